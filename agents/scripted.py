@@ -1,12 +1,36 @@
 """The scripted navigation policy: steers by the localizer's estimate alone (the topological observation).
 
-It plans the tree path from the estimated node to the target. If the next node on that path is the
-parent, the scope went the wrong way: retract, straightening. Otherwise it centres the tracked lumen whose
-label lies on the path (the nearest such label wins), or, with none labelled, the largest active lumen,
-and advances at a speed that falls as the lumen leaves the image centre; facing several unlabelled lumens
-(a branching point the localizer has not resolved yet) it holds position. At the target it holds still.
-Steering is a PI law on the lumen's offset from the image centre (tendon force sets curvature, so holding
-a bend needs the integral), as a bronchoscopist keeps the lumen centred.
+It plans the tree path from the estimated node to the target and picks what to steer at, in order:
+
+1. the estimate is the target: advance on the lumens in view (as in 5) for ``settle`` more frames, then
+   hold still. The localizer names a branch as entered once its siblings have left the view, which can
+   be a few millimetres before the tip passes the carina; settling in puts the tip inside the target;
+2. the next node on the path is the parent (the estimate says the scope went the wrong way): retract,
+   straightening, until the localizer sees the parent's branching point again;
+3. an active lumen whose label lies on the path, or inside the next node of the path (a grandchild
+   seen from the parent): centre it and advance (the path's own label first, then the largest);
+4. a lost track with such a label (the lumen left the view or blinked out for a few frames): steer
+   towards where it was seen, advancing slowly;
+5. only unlabelled lumens in view: centre their union and advance. One lumen is a tunnel (the branch's
+   far end), advanced on at full speed; several are a branching point the localizer has not labelled
+   yet, approached slowly: centring the union keeps every orifice in view so that the localizer can
+   label them left to right, where steering at one of them would pull the others out of view before
+   they are labelled (the far carina reads as one dark blob that splits as the scope comes closer);
+6. labelled lumens in view, none towards the path: the wanted lumen is out of view. The tree's
+   left-to-right order says on which side of the visible ones it lies; bend that way and creep on
+   until it appears (a lobar orifice on the side wall, such as the right upper lobe's, comes into view
+   only from near it and turned towards it);
+7. stuck: the estimate has not changed for ``stuck_frames`` frames below the trachea (a blind end, such as a segmental
+   branch the tree model does not name, or the tip caught at a carina): retract for ``retreat_frames``,
+   straightening, and try again;
+8. nothing in view (tip against the wall, or a frame the detector cannot read): back off slowly,
+   straightening.
+
+Steering is a PI law on the lumen's offset from the image centre (tendon force sets curvature, so
+holding a bend needs the integral), as a bronchoscopist keeps the lumen centred; insertion speed falls
+with that offset so the tip turns before it advances. Speeds are fractions of the insertion actuator's
+15 mm/s: the localizer's flow needs the image to expand by more than its dead band to read "forward",
+and it moves the estimate only while moving forward, so the slow speeds stay above about 3 mm/s.
 """
 
 from __future__ import annotations
@@ -17,16 +41,28 @@ import numpy as np
 
 from localization.tree import AirwayTree
 
+PRESENT, X0, Y0, X1, Y1, ON_PATH, ACTIVE = range(7)
+
 
 @dataclass
 class ScriptedGains:
     """Controller constants (dimensionless: offsets are in half-frames, commands in [-1, 1])."""
 
-    kp: float = 0.8
-    ki: float = 0.08
-    speed: float = 0.7
-    search_speed: float = 0.4
-    retract_speed: float = 0.8
+    kp: float = 0.2
+    ki: float = 0.015
+    speed: float = 0.7  # advancing on a labelled lumen of the path
+    search_speed: float = 0.3  # advancing on unlabelled lumens or towards a lost one
+    retract_speed: float = 0.4
+    backoff_speed: float = 0.3  # nothing in view
+    align_power: float = 2.0  # speed scales with (1 - offset) ** align_power
+    min_advance: float = 0.4  # ... but not below this fraction: steady forward motion keeps the flow reading "forward"
+    settle: int = 60  # frames advanced into the target once the estimate reaches it
+    creep_speed: float = 0.15  # while looking for an out-of-view lumen
+    straighten: float = 0.97  # bend kept per frame while backing off blind
+    stuck_frames: int = 300  # 10 s at one estimated node counts as stuck
+    retreat_frames: int = 40  # then retract about 16 mm
+    near_width: float = 0.35  # lumen width (fraction of the frame) from which it is steered at alone
+    side_offset: float = 0.25  # how far beside the visible lumens (fraction of the frame) it is looked for
 
 
 class ScriptedPolicy:
@@ -39,34 +75,87 @@ class ScriptedPolicy:
 
     def reset(self) -> None:
         self._integral = np.zeros(2)
+        self._settled = 0
+        self._same = 0
+        self._retreat = 0
+        self._last_node: str | None = None
+
+    def _command(self, insertion: float, bend_scale: float = 1.0) -> np.ndarray:
+        return np.array([insertion, *np.clip(bend_scale * self._integral, -1, 1), 0.0], dtype=np.float32)
+
+    def _steer(self, box: np.ndarray, speed: float) -> np.ndarray:
+        """Centre ``box`` (x0, y0, x1, y1, fractions of the frame), advancing at ``speed`` when aligned."""
+        # offset of the box centre from the image centre, +x right, +y up (image rows grow downwards)
+        err = np.array([(box[0] + box[2]) - 1.0, 1.0 - (box[1] + box[3])])
+        self._integral = np.clip(self._integral + self.gains.ki * err, -1.0, 1.0)
+        bend = np.clip(self.gains.kp * err + self._integral, -1.0, 1.0)
+        aligned = max(0.0, 1.0 - float(np.linalg.norm(err))) ** self.gains.align_power
+        return np.array([speed * max(self.gains.min_advance, aligned), bend[0], bend[1], 0.0], dtype=np.float32)
+
+    def _aim(self, box: np.ndarray, in_view: np.ndarray) -> np.ndarray:
+        """Where to steer for the lumen ``box`` with the lumens ``in_view`` around it.
+
+        From afar, at a branching point, the centre of all the lumens in view (the carina), moving
+        onto the chosen lumen as it grows to ``near_width`` of the frame: turning into a bronchus from
+        well above its carina points the tip at the wall (the bending section is 40 mm long), and keeps
+        the sibling lumens in view, which the localizer needs to keep the labels apart.
+        """
+        if len(in_view) < 2:
+            return box
+        union = np.array([in_view[:, 0].min(), in_view[:, 1].min(), in_view[:, 2].max(), in_view[:, 3].max()])
+        f = min(1.0, float(box[2] - box[0]) / self.gains.near_width)
+        return union + f * (box - union)
 
     def act(self, obs: dict) -> np.ndarray:
         tree, g = self.tree, self.gains
         node, target = tree.nodes[int(obs["node"])], tree.nodes[int(obs["target"])]
+        self._same = self._same + 1 if node == self._last_node else 0
+        self._last_node = node
+        if self._retreat > 0:
+            self._retreat -= 1
+            self._integral *= g.straighten
+            return self._command(-g.retract_speed)
+        if node not in (target, tree.root) and self._same >= g.stuck_frames:
+            self._same, self._retreat = 0, g.retreat_frames
         if node == target:
-            self._integral[:] = 0.0
-            return np.zeros(4, dtype=np.float32)
+            self._settled += 1
+            if self._settled > g.settle:
+                return self._command(0.0)
+        else:
+            self._settled = 0
         path = tree.path(node, target)
-        if path[1] == tree.parent(node):
+        want = path[1] if len(path) > 1 else target
+        if want == tree.parent(node):
             self._integral *= 0.9
-            return np.array([-g.retract_speed, 0.5 * self._integral[0], 0.5 * self._integral[1], 0.0], dtype=np.float32)
-        lumens = obs["lumens"]
-        present = lumens[:, 0] > 0.5
-        active = present & (lumens[:, 6] > 0.5)
-        on_path = active & (lumens[:, 5] > 0.5)
-        candidates = np.flatnonzero(on_path) if on_path.any() else np.flatnonzero(active)
-        if len(candidates) == 0:
-            return np.array([g.search_speed, *np.clip(self._integral, -1, 1), 0.0], dtype=np.float32)
-        if not on_path.any() and len(candidates) > 1:
-            # A branching point whose lumens carry no label yet: hold position until the localizer names
-            # them, rather than drifting into whichever branch happens to be straight ahead.
-            return np.array([0.0, *np.clip(self._integral, -1, 1), 0.0], dtype=np.float32)
-        boxes = lumens[candidates, 1:5]
+            return self._command(-g.retract_speed)
+        lumens = np.asarray(obs["lumens"])
+        present = lumens[:, PRESENT] > 0.5
+        active = present & (lumens[:, ACTIVE] > 0.5)
+        boxes = lumens[:, X0:Y1 + 1]
+        labels = [tree.nodes[int(k) - 1] if k > 0 else None for k in np.asarray(obs["labels"])]
+        # 1: on the path; 2: inside the next node; 3: elsewhere; 0: unlabelled, or a label of the branch
+        # the scope is in (given before the localizer moved its estimate), which says nothing new
+        rank = np.array([0 if lab is None or tree.is_ancestor(lab, want) and lab not in path[1:]
+                         else 1 if lab in path[1:] else 2 if tree.is_ancestor(want, lab) else 3 for lab in labels])
         areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-        box = boxes[int(np.argmax(areas))]
-        # offset of the lumen centre from the image centre, +x right, +y up (image rows grow downwards)
-        err = np.array([(box[0] + box[2]) - 1.0, 1.0 - (box[1] + box[3])])
-        self._integral = np.clip(self._integral + g.ki * err, -1.0, 1.0)
-        bend = np.clip(g.kp * err + self._integral, -1.0, 1.0)
-        speed = (g.speed if on_path.any() else g.search_speed) * float(max(0.0, 1.0 - np.linalg.norm(err)))
-        return np.array([speed, bend[0], bend[1], 0.0], dtype=np.float32)
+        for pool, speed in ((active, g.speed), (present, g.search_speed)):
+            towards = pool & (rank >= 1) & (rank <= 2)
+            if towards.any():
+                best = min(np.flatnonzero(towards), key=lambda i: (rank[i], -areas[i]))
+                return self._steer(self._aim(boxes[best], boxes[active]), speed)
+        if not active.any():
+            self._integral *= g.straighten
+            return self._command(-g.backoff_speed)
+        elsewhere = present & (rank == 3)
+        if elsewhere.any():
+            # Look beside the visible lumens while creeping on. Backing off instead would read as a
+            # retraction to the localizer, which then moves its estimate up the tree.
+            left = all(tree.left_of(want, labels[i]) for i in np.flatnonzero(elsewhere))
+            seen = boxes[elsewhere]
+            x = seen[:, 0].min() - g.side_offset if left else seen[:, 2].max() + g.side_offset
+            y = 0.5 * (seen[:, 1].min() + seen[:, 3].max())
+            self._steer(np.array([x, y, x, y]), 0.0)
+            return self._command(g.creep_speed)
+        seen = boxes[present]
+        union = np.array([seen[:, 0].min(), seen[:, 1].min(), seen[:, 2].max(), seen[:, 3].max()])
+        return self._steer(union, g.speed if present.sum() == 1 else g.search_speed)

@@ -5,6 +5,18 @@ estimate only), with one environment per process (``--envs``), each on one of th
 drawing a random target at every episode. TensorBoard logs go to ``--logdir``; checkpoints are written
 every ``--checkpoint-every`` steps beside the output, and ``--resume`` continues from the newest one (the
 step count carries on). Train on training anatomies only: the evaluation anatomies must stay unseen.
+
+**Warm start** (``--demos N``): PPO from scratch needs millions of rendered steps to find the lumen at
+all (a rendered, localized step costs about 10 ms on one core here, so a million steps is hours on
+this machine's two cores). With ``--demos N`` the policy is first fitted to N episodes of the scripted
+policy (:mod:`agents.scripted`, which reads the same observation) by behaviour cloning, a regression
+of the Gaussian policy's mean onto the scripted actions, and PPO then fine-tunes it from a narrow
+action distribution (``--log-std``) so that its exploration stays near the demonstrated behaviour.
+
+**Previous action.** The scripted policy steers with an integral (tendon force sets curvature), so
+its action depends on its past; the observation holds only the localizer's estimate. The PPO policy
+therefore also sees its own previous action (``previous_action``, :class:`WithPreviousAction`): the
+policy's memory, not simulator state. :class:`agents.policies.PPOPolicy` supplies it at run time.
 """
 
 from __future__ import annotations
@@ -19,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 DEFAULT_ANATOMIES = (21, 22, 23, 24, 25, 26)
-TRAIN_EPISODE_STEPS = 900
+TRAIN_EPISODE_STEPS = 1200
 
 
 class RandomTarget(gym.Wrapper):
@@ -37,6 +49,31 @@ class RandomTarget(gym.Wrapper):
         return self.env.reset(seed=seed, options={**(options or {}), "target": target})
 
 
+class WithPreviousAction(gym.Wrapper):
+    """Adds ``previous_action`` (the action of the last step, zeros after reset) to a Dict observation."""
+
+    KEY = "previous_action"
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        assert isinstance(env.observation_space, gym.spaces.Dict), "WithPreviousAction needs a Dict observation"
+        self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, self.KEY: env.action_space})
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict]:
+        obs, info = self.env.reset(**kwargs)
+        return with_previous_action(obs, np.zeros(self.action_space.shape, dtype=np.float32)), info
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        clipped = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        return with_previous_action(obs, clipped), reward, terminated, truncated, info
+
+
+def with_previous_action(obs: dict, action: np.ndarray) -> dict:
+    """``obs`` with the ``previous_action`` entry (what :class:`WithPreviousAction` adds)."""
+    return {**obs, WithPreviousAction.KEY: np.asarray(action, dtype=np.float32)}
+
+
 def make_env(anatomy: int | str, targets: list[str], observation: str, image_size: int) -> Callable[[], gym.Env]:
     """A factory for one training environment (what vectorized environments want)."""
 
@@ -46,9 +83,97 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
 
         env = BronchoscopyEnv(targets[0], anatomy=anatomy, observation=observation, image_size=image_size)
         env = gym.wrappers.TimeLimit(env, TRAIN_EPISODE_STEPS)
+        if isinstance(env.observation_space, gym.spaces.Dict):
+            env = WithPreviousAction(env)
         return RandomTarget(gym.wrappers.RecordEpisodeStatistics(env), targets)
 
     return thunk
+
+
+def _demonstration(job: tuple[int | str, str, int, str, int]) -> tuple[list[dict], np.ndarray, np.ndarray]:
+    """One scripted episode: its observations (with the previous action), actions and rewards."""
+    anatomy, target, seed, observation, image_size = job
+    import torch
+
+    torch.set_num_threads(1)
+    from agents.scripted import ScriptedPolicy
+
+    env = make_env(anatomy, [target], observation, image_size)()
+    policy = ScriptedPolicy(env.unwrapped.tree)
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards = [], [], []
+    done = False
+    while not done:
+        action = policy.act(obs)
+        observations.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        rewards.append(reward)
+        done = terminated or truncated
+    env.close()
+    return observations, np.asarray(actions, dtype=np.float32), np.asarray(rewards, dtype=np.float32)
+
+
+def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: list[str], *, observation: str, image_size: int,
+                           workers: int, seed: int, progress: Callable[[int], None] | None = None) -> list[tuple[list[dict], np.ndarray, np.ndarray]]:
+    """``episodes`` scripted episodes over the training anatomies and targets, in ``workers`` processes."""
+    from multiprocessing import get_context
+
+    rng = np.random.default_rng(seed)
+    jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size)
+            for i in range(episodes)]
+    out = []
+    with get_context("spawn").Pool(max(1, workers)) as pool:
+        for k, demo in enumerate(pool.imap_unordered(_demonstration, jobs)):
+            out.append(demo)
+            if progress:
+                progress(k + 1)
+    return out
+
+
+def behaviour_clone(model: Any, demos: list[tuple[list[dict], np.ndarray, np.ndarray]], *, epochs: int = 30, batch_size: int = 256,
+                    learning_rate: float = 1e-3, seed: int = 0) -> float:
+    """Fit the policy's action mean to the demonstrated actions and its value to their discounted returns.
+
+    Returns the final mean squared action error. The value fit lets PPO's first advantages mean something.
+    """
+    import torch
+
+    obs = [o for d in demos for o in d[0]]
+    actions = np.concatenate([d[1] for d in demos])
+    returns = []
+    for _, _, rewards in demos:
+        g, out = 0.0, np.empty_like(rewards)
+        for i in range(len(rewards) - 1, -1, -1):
+            g = rewards[i] + model.gamma * g
+            out[i] = g
+        returns.append(out)
+    value_target = torch.as_tensor(np.concatenate(returns))
+    stacked = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    policy = model.policy
+    optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate)
+    gen = np.random.default_rng(seed)
+    target_actions = torch.as_tensor(actions)
+    loss_value = float("nan")
+    policy.set_training_mode(True)
+    for _ in range(epochs):
+        order = gen.permutation(len(actions))
+        total = 0.0
+        for start in range(0, len(order), batch_size):
+            idx = order[start:start + batch_size]
+            obs_t, _ = policy.obs_to_tensor({k: v[idx] for k, v in stacked.items()})
+            dist = policy.get_distribution(obs_t)
+            mean = dist.distribution.mean
+            values = policy.predict_values(obs_t).flatten()
+            action_loss = torch.nn.functional.mse_loss(mean, target_actions[idx])
+            loss = action_loss + 1e-3 * torch.nn.functional.mse_loss(values, value_target[idx])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += action_loss.item() * len(idx)
+        loss_value = total / len(order)
+    policy.set_training_mode(False)
+    return loss_value
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
@@ -59,25 +184,41 @@ def latest_checkpoint(folder: Path) -> Path | None:
 
 def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: list[str], n_envs: int = 2, observation: str = "topological",
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
-          progress: Callable[[int], None] | None = None) -> Path:
-    """Train (or resume) PPO and save the policy to ``out`` atomically; returns ``out``."""
+          progress: Callable[[int], None] | None = None, demos: int = 0, log_std: float = -1.6,
+          learning_rate: float = 1e-4, report: Callable[[str], None] = print) -> Path:
+    """Train (or resume) PPO, warm-started from ``demos`` scripted episodes, and save the policy to
+    ``out`` atomically; returns ``out``."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+    ckpt_dir = out.parent / f"{out.stem}_checkpoints"
+    previous = latest_checkpoint(ckpt_dir) if resume else None
+    demonstrations = []
+    if demos > 0 and previous is None:
+        from tqdm import tqdm
+
+        with tqdm(total=demos, unit="demo", file=sys.stderr, dynamic_ncols=True, desc="scripted demonstrations") as bar:
+            demonstrations = collect_demonstrations(demos, anatomies, targets, observation=observation, image_size=image_size,
+                                                    workers=n_envs, seed=seed, progress=lambda k: bar.update(k - bar.n))
+        steps = sum(len(d[1]) for d in demonstrations)
+        reached = sum(bool(d[2][-1] >= 10.0) for d in demonstrations)
+        report(f"{len(demonstrations)} demonstrations, {steps} steps, {reached} reached their target")
     factories = [make_env(anatomies[i % len(anatomies)], targets, observation, image_size) for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
     vec.seed(seed)
-    ckpt_dir = out.parent / f"{out.stem}_checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     policy = "MultiInputPolicy" if isinstance(vec.observation_space, gym.spaces.Dict) else (
         "CnnPolicy" if observation == "image" else "MlpPolicy")
-    previous = latest_checkpoint(ckpt_dir) if resume else None
     if previous is not None:
         model = PPO.load(previous, env=vec, tensorboard_log=str(logdir) if logdir else None)
     else:
-        model = PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=3e-4, gamma=0.99, seed=seed, verbose=0,
-                    tensorboard_log=str(logdir) if logdir else None)
+        model = PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=learning_rate, gamma=0.99, seed=seed, verbose=0,
+                    policy_kwargs={"log_std_init": log_std}, tensorboard_log=str(logdir) if logdir else None)
+        if demonstrations:
+            error = behaviour_clone(model, demonstrations, seed=seed)
+            report(f"behaviour cloning: mean squared action error {error:.4f}")
+            model.save(ckpt_dir / "ppo_bc_0_steps.zip")
 
     class Progress(BaseCallback):
         def _on_step(self) -> bool:
@@ -87,7 +228,8 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
 
     callbacks = CallbackList([CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"), Progress()])
     remaining = max(timesteps - model.num_timesteps, 0) if previous is not None else timesteps
-    model.learn(remaining, callback=callbacks, reset_num_timesteps=previous is None, tb_log_name="ppo")
+    if remaining > 0:
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=previous is None, tb_log_name="ppo")
     tmp = out.with_name(f".{out.stem}.tmp.zip")
     model.save(tmp)
     os.replace(tmp, out)
@@ -107,6 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--logdir", type=Path, default=Path("runs/ppo_tb"), help="TensorBoard log folder")
     p.add_argument("--checkpoint-every", type=int, default=20_000, help="steps between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint beside --out")
+    p.add_argument("--demos", type=int, default=0, help="scripted episodes to clone before PPO (warm start), default 0")
+    p.add_argument("--log-std", type=float, default=-1.6, help="initial log standard deviation of the actions, default -1.6")
+    p.add_argument("--learning-rate", type=float, default=1e-4, help="PPO learning rate, default 1e-4")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
@@ -120,8 +265,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UnknownNodeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.timesteps < 1 or args.envs < 1 or not anatomies:
-        print("error: --timesteps and --envs must be >= 1 and --anatomies must name at least one anatomy", file=sys.stderr)
+    if args.timesteps < 0 or args.envs < 1 or args.demos < 0 or not anatomies or (args.timesteps == 0 and args.demos == 0):
+        print("error: --timesteps and --demos must be >= 0 (not both 0), --envs >= 1, and --anatomies must name at least one anatomy",
+              file=sys.stderr)
         return 2
     from tqdm import tqdm
 
@@ -134,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
 
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                seed=args.seed, progress=progress)
+                seed=args.seed, progress=progress, demos=args.demos, log_std=args.log_std, learning_rate=args.learning_rate,
+                report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")
     return 0

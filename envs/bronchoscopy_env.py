@@ -12,10 +12,13 @@ from gymnasium import spaces
 from envs.anatomy.centerline import Location
 from envs.anatomy.model import Anatomy
 from envs.anatomy.registry import load_anatomy
+from envs.appearance import Appearance, AppearanceConfig, as_config
+from envs.breathing import Breathing, BreathingConfig, BreathingField
 from envs.camera import TipCamera
 from envs.observations import ObservationContext, ScopeState, make_observation
 from envs.scene import TENDONS, SceneLayout, build_scene
 from localization.tree import AirwayTree
+from localization.types import Estimate
 
 FRAME_RATE = 30.0
 
@@ -46,8 +49,9 @@ class BronchoscopyEnv(gym.Env):
     ## Observation space
     Chosen by ``observation``:
 
-    | mode    | space                              | content                                               |
-    |---------|------------------------------------|-------------------------------------------------------|
+    | mode        | space                              | content                                           |
+    |-------------|------------------------------------|---------------------------------------------------|
+    | topological | ``Dict`` (the default)             | the BronchoTop localizer's estimate from the frames alone: node probabilities, estimated node, target, tracked lumens (6 slots, left to right), their labels, motion direction, switch pending; see :class:`envs.observations.TopologicalObservation`. No simulator ground truth. |
     | image   | ``Box(0, 255, (H, W, 3), uint8)``  | tip-camera RGB frame                                  |
     | state   | ``Box(-inf, inf, (11,), float64)`` | privileged: tip xyz (m), tip quaternion, insertion (m), roll (rad), bending x/y (rad) |
 
@@ -68,16 +72,22 @@ class BronchoscopyEnv(gym.Env):
     ## Info
     ``node`` (true node at the tip), ``branch`` (geometric branch, incl. segmental), ``tip_pos`` (xyz, m),
     ``tip_quat``, ``distance_to_target`` (m, along the airway), ``wall_force`` (N), ``in_lumen``,
-    ``reward_terms``, ``success``, ``target``.
+    ``breathing_phase`` (0 end-exhale .. 1 end-inhale; 0 without breathing), ``reward_terms``, ``success``,
+    ``target``. ``tip_pos`` is where the tip is; node, branch, distance and ``in_lumen`` are measured in the
+    anatomy's rest frame (``env.breathing.to_rest``), so they stay exact while the airway breathes.
 
     ## Arguments
     ``target`` (any of the 14 non-root nodes or an alias), ``anatomy`` (procedural seed, the name of an airway
     imported with ``python -m envs.import_airway``, or an :class:`Anatomy`),
-    ``observation`` ("image" or "state"), ``image_size`` (int or (height, width); default 256),
-    ``frame_skip`` (physics substeps per step; default one video frame), ``render_mode`` ("rgb_array").
+    ``observation`` ("topological", the default, "image" or "state"), ``image_size`` (int or (height, width); default 256),
+    ``frame_skip`` (physics substeps per step; default one video frame), ``render_mode`` ("rgb_array"),
+    ``breathing`` (airway motion: amplitude in mm at the deepest airway, or an
+    :class:`envs.breathing.BreathingConfig`; default 0 = still; the cycle's start is drawn at reset),
+    ``appearance`` (randomized light, optics, sensor and mucosa: "none", "mild", "strong", "LEVEL:FACTOR,..."
+    or an :class:`envs.appearance.AppearanceConfig`; drawn at reset; default "none" = the nominal frames).
 
     ## Version history
-    - v0: first release.
+    - v0: first release (default observation ``topological``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(FRAME_RATE)}
@@ -87,11 +97,13 @@ class BronchoscopyEnv(gym.Env):
         target: str = "LB4+5",
         *,
         anatomy: int | str | Anatomy = 0,
-        observation: str = "image",
+        observation: str = "topological",
         image_size: int | tuple[int, int] = 256,
         frame_skip: int | None = None,
         render_mode: str | None = None,
         tree: AirwayTree | None = None,
+        breathing: float | BreathingConfig = 0.0,
+        appearance: str | AppearanceConfig = "none",
     ) -> None:
         self.tree = tree or AirwayTree.load()
         self.target = self.tree.resolve_target(target)
@@ -103,9 +115,15 @@ class BronchoscopyEnv(gym.Env):
             raise ValueError(f"image_size must be at least 16 pixels, got {image_size!r}")
         self.image_size = (int(h), int(w))
         self.anatomy = anatomy if isinstance(anatomy, Anatomy) else load_anatomy(anatomy, self.tree)
-        spec, self.layout = build_scene(self.anatomy)
+        config = BreathingConfig.of(breathing)
+        field = BreathingField(config, self.anatomy) if config.on else None
+        spec, self.layout = build_scene(self.anatomy, breathing=field)
+        self.appearance = Appearance(as_config(appearance))
+        self.appearance.extend_scene(spec)
         self.model: mujoco.MjModel = spec.compile()
         self.data = mujoco.MjData(self.model)
+        self.breathing = Breathing(field, self.model, self.layout.slabs, self.layout.branch_geoms)
+        self.appearance.attach(self.model, self.anatomy, self.layout.camera, self.breathing)
         step_time = 1.0 / FRAME_RATE
         self.frame_skip = int(frame_skip) if frame_skip is not None else max(1, round(step_time / self.model.opt.timestep))
         if self.frame_skip < 1:
@@ -132,7 +150,8 @@ class BronchoscopyEnv(gym.Env):
     @property
     def camera(self) -> TipCamera:
         if self._camera is None:
-            self._camera = TipCamera(self.model, self.layout.camera, list(self.layout.branch_geoms.values()), *self.image_size)
+            self._camera = TipCamera(self.model, self.layout.camera, list(self.layout.branch_geoms.values()), *self.image_size,
+                                     breathing=self.breathing)
         return self._camera
 
     def scope_state(self) -> ScopeState:
@@ -147,6 +166,14 @@ class BronchoscopyEnv(gym.Env):
             roll=float(self.data.joint("roll").qpos[0]),
             bending=np.array([self.data.qpos[self._bend_x].sum(), self.data.qpos[self._bend_y].sum()]),
         )
+
+    @property
+    def estimate(self) -> Estimate | None:
+        """The localizer's estimate for the last observed frame (``observation="topological"``), else None.
+
+        For overlays and for measuring localization along an episode; policies read the observation.
+        """
+        return getattr(self._obs, "estimate", None)
 
     @property
     def distance_to_target(self) -> float:
@@ -182,7 +209,7 @@ class BronchoscopyEnv(gym.Env):
             ctrl[self._act[neg]] = self._ctrl_hi[self._act[neg]] * max(-axis, 0.0)
 
     def _frame(self) -> np.ndarray:
-        self._last_frame = self.camera.render(self.data)
+        self._last_frame = self.appearance.render(self.camera, self.data)
         self._frame_current = True
         return self._last_frame
 
@@ -193,7 +220,7 @@ class BronchoscopyEnv(gym.Env):
 
     def _locate(self, state: ScopeState) -> tuple[Location, float]:
         """The tip's place on the centerline and its distance along the airway to the goal."""
-        loc = self.anatomy.centerline.locate(state.tip_pos)
+        loc = self.anatomy.centerline.locate(self.breathing.to_rest(state.tip_pos))
         return loc, self.anatomy.centerline.geodesic(loc, self._goal)
 
     def _info(self, state: ScopeState, loc: Location, terms: dict[str, float]) -> dict[str, Any]:
@@ -205,7 +232,8 @@ class BronchoscopyEnv(gym.Env):
             "tip_quat": state.tip_quat,
             "distance_to_target": self._distance,
             "wall_force": terms["wall_force"],
-            "in_lumen": bool(self.anatomy.inside(state.tip_pos[None])[0]),
+            "in_lumen": bool(self.anatomy.inside(self.breathing.to_rest(state.tip_pos)[None])[0]),
+            "breathing_phase": self.breathing.phase,
             "reward_terms": terms,
             "success": loc.node == self.target,
         }
@@ -224,6 +252,8 @@ class BronchoscopyEnv(gym.Env):
             self._goal = self.anatomy.centerline.goal(self.target)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._insert_qpos] = float(self.np_random.uniform(0.0, 0.001))
+        self.breathing.reset(self.data, self.np_random)
+        self.appearance.reset(self.np_random, self._camera)
         mujoco.mj_forward(self.model, self.data)
         self._obs.reset()
         state = self.scope_state()
@@ -233,7 +263,7 @@ class BronchoscopyEnv(gym.Env):
 
     def step(self, action: np.ndarray) -> tuple[object, float, bool, bool, dict[str, Any]]:
         self._apply_action(action)
-        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        self.breathing.step(self.data, self.frame_skip)
         force = self.wall_force()
         state = self.scope_state()
         loc, distance = self._locate(state)

@@ -5,14 +5,22 @@ behind the camera or so far ahead that the tip light leaves it black. Each frame
 branch meshes whose bounding box is within ``cull_distance`` of the camera and not wholly behind it; the
 light's inverse-square falloff makes what is left out darker than one grey level (tests compare culled and
 full frames).
+
+With breathing (``envs/breathing.py``) the culling boxes follow the moving meshes, and each frame first
+uploads the posed shape of the visible meshes whose upload is from another phase.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
 from envs.gl import require_rendering
+
+if TYPE_CHECKING:
+    from envs.breathing import Breathing
 
 SHOWN_GROUP, HIDDEN_GROUP = 1, 2
 
@@ -20,7 +28,8 @@ SHOWN_GROUP, HIDDEN_GROUP = 1, 2
 class TipCamera:
     """RGB (and segmentation) frames from the named camera, with distance culling of branch meshes."""
 
-    def __init__(self, model: mujoco.MjModel, camera: str, geoms: list[str], height: int, width: int, cull_distance: float | None = 0.09) -> None:
+    def __init__(self, model: mujoco.MjModel, camera: str, geoms: list[str], height: int, width: int, cull_distance: float | None = 0.09,
+                 breathing: Breathing | None = None) -> None:
         require_rendering()
         self.model = model
         self.camera = camera
@@ -43,20 +52,37 @@ class TipCamera:
             lo.append(w.min(axis=0))
             hi.append(w.max(axis=0))
         self._lo, self._hi = np.array(lo), np.array(hi)
-        self._corners = np.stack([np.where(np.array(bits)[None, :], self._hi, self._lo) for bits in np.ndindex(2, 2, 2)], axis=1)
+        self._corners = self._box_corners(self._lo, self._hi)
+        self.breathing = breathing if breathing is not None and breathing.on else None
+        self._uploaded = np.zeros(len(self._geom_ids))  # the phase each mesh was last uploaded at (rest: 0)
+
+    @staticmethod
+    def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        return np.stack([np.where(np.array(bits)[None, :], hi, lo) for bits in np.ndindex(2, 2, 2)], axis=1)
 
     def _cull(self, data: mujoco.MjData) -> None:
+        lo, hi, corners = self._lo, self._hi, self._corners
+        if self.breathing is not None:
+            shift_lo, shift_hi = self.breathing.mesh_bounds_shift(self._geom_ids)
+            lo, hi = lo + shift_lo, hi + shift_hi
+            corners = self._box_corners(lo, hi)
         if self.cull_distance is None:
-            self.model.geom_group[self._geom_ids] = SHOWN_GROUP
-            return
-        cam = data.cam(self.camera)
-        pos = cam.xpos
-        forward = -cam.xmat.reshape(3, 3)[:, 2]
-        nearest = np.clip(pos, self._lo, self._hi)
-        dist = np.linalg.norm(nearest - pos, axis=1)
-        ahead = ((self._corners - pos) @ forward).max(axis=1)
-        visible = (dist <= self.cull_distance) & (ahead > -0.005)
+            visible = np.ones(len(self._geom_ids), bool)
+        else:
+            cam = data.cam(self.camera)
+            pos = cam.xpos
+            forward = -cam.xmat.reshape(3, 3)[:, 2]
+            nearest = np.clip(pos, lo, hi)
+            dist = np.linalg.norm(nearest - pos, axis=1)
+            ahead = ((corners - pos) @ forward).max(axis=1)
+            visible = (dist <= self.cull_distance) & (ahead > -0.005)
         self.model.geom_group[self._geom_ids] = np.where(visible, SHOWN_GROUP, HIDDEN_GROUP)
+        if self.breathing is not None:
+            stale = visible & (self._uploaded != self.breathing.phase)
+            if stale.any():
+                self._renderer._gl_context.make_current()  # the renderer keeps its contexts private
+                self.breathing.upload(self._renderer._mjr_context, self._geom_ids[stale])
+                self._uploaded[stale] = self.breathing.phase
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
         """The RGB frame, uint8 (height, width, 3)."""
@@ -85,6 +111,36 @@ class TipCamera:
         finally:
             self._renderer.disable_depth_rendering()
         return depth
+
+    def upload_texture(self, texid: int) -> None:
+        """Send the model's texture ``texid`` to the GPU again after ``model.tex_data`` changed.
+
+        The renderer copies textures into its GL context once, when it is made; mujoco.Renderer has no
+        public handle for a later upload, so this reaches its context and makes it current first.
+        """
+        gl = self._renderer._gl_context
+        if gl is not None:
+            gl.make_current()
+        mujoco.mjr_uploadTexture(self.model, self._renderer._mjr_context, texid)
+
+    def last_depth(self) -> np.ndarray:
+        """The depth (as :meth:`depth` gives it) of the frame :meth:`render` drew last, without a second render.
+
+        Reads the depth buffer that render left behind (through the renderer's private context, as
+        :meth:`upload_texture` does) and undoes the perspective mapping as mujoco.Renderer does for its
+        depth mode: reversed Z, in float32 coefficients, converted in float64.
+        """
+        r = self._renderer
+        if r._gl_context is not None:
+            r._gl_context.make_current()
+        buffer = np.empty((self.height, self.width), np.float32)
+        mujoco.mjr_readPixels(None, buffer, r._rect, r._mjr_context)
+        extent = self.model.stat.extent
+        near, far = np.float32(self.model.vis.map.znear * extent), np.float32(self.model.vis.map.zfar * extent)
+        c = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        d = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        depth = (d / (buffer.astype(np.float64) + c)).astype(np.float32)
+        return np.flipud(depth) if r._gl_context is not None else depth
 
     def close(self) -> None:
         self._renderer.close()

@@ -10,11 +10,14 @@ intensity: the same definition holds under any appearance. From afar both main b
 lumen, as they do on a real image; near the carina its lit ridge splits them. Each lumen is attributed
 (from the segmentation render) to the branch opening at the end of the camera's branch whose subtree
 covers most of its pixels, or to the camera's own branch when it is just the far part of that branch.
+With a ``warp`` (:meth:`envs.appearance.Appearance.warp`), both renders first go through the frames' lens
+distortion and image mask, so boxes stay on the lumens of distorted, masked frames.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import mujoco
@@ -42,8 +45,10 @@ class LumenOracle:
     """Visible lumens for the camera's current pose, from depth and segmentation renders."""
 
     def __init__(self, model: mujoco.MjModel, anatomy: Anatomy, camera: TipCamera, branch_geoms: dict[str, str],
-                 depth_ratio: float = 2.5, min_depth: float = 0.015, min_area: float = 0.002) -> None:
+                 depth_ratio: float = 2.5, min_depth: float = 0.015, min_area: float = 0.002,
+                 warp: Callable[[np.ndarray, float], np.ndarray] | None = None) -> None:
         self.anatomy = anatomy
+        self.warp = warp  # maps label images through the frames' geometry (lens distortion, mask; envs.appearance)
         self.camera = camera
         self.depth_ratio = depth_ratio
         self.min_depth = min_depth
@@ -57,9 +62,12 @@ class LumenOracle:
 
     def lumens(self, data: mujoco.MjData) -> list[Lumen]:
         cam = data.cam(self.camera.camera)
-        here = self.anatomy.centerline.locate(cam.xpos).branch
-        branch_px = self._lut[self.camera.segmentation(data) + 1]
-        depth = self.camera.depth(data)
+        moving = self.camera.breathing  # the camera draws the airway where breathing has moved it
+        here = self.anatomy.centerline.locate(cam.xpos if moving is None else moving.to_rest(cam.xpos)).branch
+        seg, depth = self.camera.segmentation(data), self.camera.depth(data)
+        if self.warp is not None:
+            seg, depth = self.warp(seg, -1), self.warp(depth, 0.0)
+        branch_px = self._lut[seg + 1]
         seen = branch_px >= 0
         threshold = max(self.min_depth, self.depth_ratio * float(np.median(depth[seen]))) if seen.any() else np.inf
         dark = ((depth > threshold) & seen).astype(np.uint8)

@@ -8,16 +8,22 @@ written with its ground truth. Format of one sequence folder ``DIR``:
 - ``lumens.json``: ``{"frames": [{"frame": i, "lumens": [{"branch", "node", "box": [x0, y0, x1, y1], "area"}]}]}``,
   every orifice the camera sees at that frame (see :mod:`envs.groundtruth`), boxes in pixels, ``area`` as
   a fraction of the frame;
-- ``meta.json``: how it was made (anatomy, target, profile, detour, seed, frame rate, image size, camera
-  field of view, software versions).
+- ``meta.json``: how it was made (anatomy, target, profile name and its full content, detour, appearance,
+  seed, frame rate, image size, camera field of view, software versions).
 
-Profiles: ``forward`` goes straight to the target at 40% of full insertion speed (6 mm/s, some 700-1000
-frames, like BronchoTop-Sim); ``forward-backward`` first enters a sibling branch off the path (the
-``detour``) down to the middle of its labelled part, retracts to the branching point and then goes down
-to the target, as in real sequences.
-Both dwell one second in the target at the end. Writing is atomic: frames go to a temporary folder that is
-renamed to ``DIR`` only when the sequence is complete, so an interrupted recording leaves nothing behind.
+Motion profiles are data (:mod:`envs.motion`, files in ``assets/profiles``): ``--profile`` takes a built-in
+name or a profile file. ``forward`` goes straight to the target at 40% of full insertion speed (6 mm/s,
+some 700-1000 frames, like BronchoTop-Sim); ``forward-backward`` first enters a sibling branch off the
+path (the ``detour``) down to the middle of its labelled part, retracts to the branching point and then
+goes down to the target, as in real sequences; ``inspect`` adds a pause, rolls, jitter and a retraction at
+the target. Each ends one second past its arrival in the target. Writing is atomic: frames go to a
+temporary folder that is renamed to ``DIR`` only when the sequence is complete, so an interrupted
+recording leaves nothing behind.
 ``--set FILE`` records every sequence listed in a set file (see ``assets/datasets/bronchotop_sim.yaml``).
+``--breathing MM`` makes the airway breathe (:mod:`envs.breathing`; recorded in ``meta.json``).
+``--appearance LEVEL`` randomizes how the frames look (:mod:`envs.appearance`; with ``--set``, for every
+sequence); the motion, labels and node sequence stay those of ``none``, and the lumen boxes go through the
+same lens distortion and mask as the frames.
 """
 
 from __future__ import annotations
@@ -29,28 +35,29 @@ import os
 import shutil
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 from envs.anatomy.registry import anatomy_arg, parse_anatomy
-
-PROFILES = ("forward", "forward-backward")
-PROFILE_SPEED = 0.4
-DWELL_FRAMES = 30
-DETOUR_DEPTH = 0.002  # a detour goes this close to the middle of its branch before turning back
+from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
+from envs.breathing import BreathingConfig, breathing_arg
+from envs.motion import MotionProfile, ProfileRunner, builtin_profiles, load_profile
 
 
 @dataclass(frozen=True)
 class SequenceSpec:
-    """One recording: which anatomy, where to, how, and with which episode seed."""
+    """One recording: which anatomy, where to, how (a profile name, file or an already built profile, such as
+    one changed in memory by :mod:`localization.sweep`), with which episode seed, looks and breathing (mm)."""
 
     anatomy: int | str
     target: str
-    profile: str
+    profile: str | MotionProfile
     seed: int
     name: str = ""
     split: str = ""
+    appearance: AppearanceConfig = AppearanceConfig()
+    breathing: float | BreathingConfig = 0.0
 
 
 def detour_for(tree, target: str) -> str | None:
@@ -69,27 +76,25 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
     import cv2
     import mujoco
 
-    from agents.oracle import OracleGains, OraclePolicy
+    from envs.anatomy.model import GEOMETRY_VERSION
     from envs.bronchoscopy_env import FRAME_RATE, BronchoscopyEnv
     from envs.groundtruth import LumenOracle
-    from envs.anatomy.model import GEOMETRY_VERSION
 
-    if spec.profile not in PROFILES:
-        raise ValueError(f"unknown profile {spec.profile!r}; valid profiles: {', '.join(PROFILES)}")
-    env = BronchoscopyEnv(spec.target, anatomy=spec.anatomy, observation="image", image_size=image_size)
-    detour = detour_for(env.tree, env.target) if spec.profile == "forward-backward" else None
-    legs = [detour, env.target] if detour else [env.target]
-    lumen_oracle = LumenOracle(env.model, env.anatomy, env.camera, env.layout.branch_geoms)
+    profile = spec.profile if isinstance(spec.profile, MotionProfile) else load_profile(spec.profile)
+    env = BronchoscopyEnv(spec.target, anatomy=spec.anatomy, observation="image", image_size=image_size, appearance=spec.appearance,
+                          breathing=spec.breathing)
+    detour = detour_for(env.tree, env.target) if profile.uses_detour else None
+    runner = ProfileRunner(env, profile, env.target, detour)
+    lumen_oracle = LumenOracle(env.model, env.anatomy, env.camera, env.layout.branch_geoms, warp=env.appearance.warp)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     try:
         (tmp / "frames").mkdir()
-        frame, info = env.reset(seed=spec.seed, options={"target": legs[0]})
-        oracle = OraclePolicy(env, OracleGains(speed=PROFILE_SPEED))
+        frame, info = env.reset(seed=spec.seed, options={"target": runner.first_target()})
         labels: list[tuple[int, str]] = []
         lumens: list[dict] = []
-        leg, dwell, i = 0, 0, 0
+        i = 0
         while i < max_frames:
             cv2.imwrite(str(tmp / "frames" / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             labels.append((i, info["node"]))
@@ -97,18 +102,13 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
             if progress:
                 progress(i, info["node"])
             i += 1
-            last_leg = leg + 1 == len(legs)
-            if info["success"] and not last_leg and info["distance_to_target"] <= DETOUR_DEPTH:
-                leg += 1
-                env.set_target(legs[leg])
-                oracle.reset()
-            elif info["success"] and last_leg:
-                if dwell >= DWELL_FRAMES:
-                    break
-                dwell += 1
-            frame, _, _, _, info = env.step(oracle.act())
+            action = runner.act(info)
+            if action is None:
+                break
+            frame, _, _, _, info = env.step(action)
         else:
-            raise RuntimeError(f"{spec.target} not reached within {max_frames} frames (anatomy {spec.anatomy})")
+            raise RuntimeError(f"profile {profile.name} not completed within {max_frames} frames: {spec.target} not reached "
+                               f"(anatomy {spec.anatomy})")
         with open(tmp / "labels.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["frame", "node"])
@@ -120,14 +120,16 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
             "split": spec.split,
             "anatomy": spec.anatomy,
             "target": env.target,
-            "profile": spec.profile,
+            "profile": profile.name,
+            "profile_content": profile.to_json(),
             "detour": detour,
+            "appearance": env.appearance.to_json(),
+            "breathing": asdict(BreathingConfig.of(spec.breathing)),
             "seed": spec.seed,
             "frames": len(labels),
             "fps": FRAME_RATE,
             "image_size": [image_size, image_size],
             "camera_fovy_deg": float(env.model.cam_fovy[env.model.camera(env.layout.camera).id]),
-            "speed_fraction": PROFILE_SPEED,
             "nodes_visited": [n for k, (_, n) in enumerate(labels) if k == 0 or n != labels[k - 1][1]],
             "versions": {"mujoco": mujoco.__version__, "geometry": GEOMETRY_VERSION, "format": 1},
         }
@@ -164,8 +166,12 @@ def main(argv: list[str] | None = None) -> int:
                                 epilog="Example: python -m envs.record --anatomy 3 --target LB4+5 --profile forward-backward --out data/lb45")
     p.add_argument("--anatomy", type=anatomy_arg, default=0, help="anatomy: procedural seed (0 = nominal) or an imported airway's name, default 0")
     p.add_argument("--target", default="LB4+5", help="target node (tree name or alias), default LB4+5")
-    p.add_argument("--profile", default="forward", choices=PROFILES, help="motion profile, default forward")
+    p.add_argument("--profile", default="forward", metavar="NAME|FILE",
+                   help=f"motion profile: built-in ({', '.join(builtin_profiles())}) or a profile file (see assets/profiles/README.md), default forward")
     p.add_argument("--seed", type=int, default=0, help="episode seed, default 0")
+    p.add_argument("--appearance", type=appearance_arg, default=AppearanceConfig(), metavar="LEVEL", help=APPEARANCE_HELP + " (with --set: for every sequence)")
+    p.add_argument("--breathing", type=breathing_arg, default=0.0, metavar="MM",
+                   help="breathing amplitude in mm at the deepest airway (envs/breathing.py), default 0 = still (with --set: for every sequence)")
     p.add_argument("--out", type=Path, required=True, help="sequence folder to write (or, with --set, the root folder)")
     p.add_argument("--set", type=Path, default=None, metavar="FILE", help="record every sequence of a set file into OUT/<split>/<name>")
     p.add_argument("--max-frames", type=int, default=3000, help="give up after this many frames, default 3000")
@@ -179,15 +185,14 @@ def main(argv: list[str] | None = None) -> int:
     tree = AirwayTree.load()
     try:
         if args.set is not None:
-            specs = load_set(args.set)
+            specs = [replace(s, appearance=args.appearance, breathing=args.breathing) for s in load_set(args.set)]
             jobs = [(s, args.out / s.split / s.name) for s in specs]
         else:
-            specs = [SequenceSpec(args.anatomy, args.target, args.profile, args.seed)]
+            specs = [SequenceSpec(args.anatomy, args.target, args.profile, args.seed, appearance=args.appearance, breathing=args.breathing)]
             jobs = [(specs[0], args.out)]
         for s, _ in jobs:
             tree.resolve_target(s.target)
-            if s.profile not in PROFILES:
-                raise ValueError(f"unknown profile {s.profile!r}; valid profiles: {', '.join(PROFILES)}")
+            load_profile(s.profile, tree)
     except (UnknownNodeError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -4,11 +4,13 @@ The scope file owns the physics; this module only repeats its link pattern as ma
 depth requires, routes the four tendons through the bending links, mounts camera and light on the tip,
 and adds the airway: one static body per branch holding its visual mesh (group 1, no collision) and its
 wall tiles (group 3, collision only), plus the guide channel the scope slides through above the trachea.
+With breathing (``envs/breathing.py``) the tiles that move go to mocap "slab" bodies instead, and the
+insertion range grows by the amplitude so the scope still reaches the deepest branches at full inhale.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
@@ -16,6 +18,7 @@ import numpy as np
 
 from envs.anatomy.model import Anatomy
 from envs.anatomy.texture import mucosa_texture
+from envs.breathing import BreathingField
 
 SCOPE_XML = Path(__file__).resolve().parent / "scope.xml"
 TENDONS = ("bend_xp", "bend_xn", "bend_yp", "bend_yn")
@@ -33,6 +36,7 @@ class SceneLayout:
     camera: str
     branch_geoms: dict[str, str]  # branch name -> visual geom name
     insertion_range: tuple[float, float]
+    slabs: dict[str, int] = field(default_factory=dict)  # breathing slab body -> its slab index (none without breathing)
 
 
 def _numeric(spec: mujoco.MjSpec, name: str) -> float:
@@ -53,11 +57,14 @@ def _add_texture(spec: mujoco.MjSpec, name: str, image: np.ndarray) -> None:
     tex.data = np.ascontiguousarray(image).tobytes()
 
 
-def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False) -> tuple[mujoco.MjSpec, SceneLayout]:
+def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False,
+                breathing: BreathingField | None = None) -> tuple[mujoco.MjSpec, SceneLayout]:
     """The spec of the scope inside ``anatomy`` (compile with ``spec.compile()``).
 
     With ``probe``, a mocap body "probe" carries a second camera and light identical to the tip's, to
     render the airway from any pose (virtual bronchoscopy views, rendering tests) without moving the scope.
+    With ``breathing``, wall tiles are grouped into the field's collision slabs, one mocap body per slab
+    that moves (slab 0 does not move and stays on the static branch bodies).
     """
     spec = mujoco.MjSpec.from_file(str(SCOPE_XML))
     link_len = _numeric(spec, "link_length")
@@ -70,7 +77,7 @@ def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False) ->
     cl = anatomy.centerline
     # Insertion reaches past the end of the deepest model node; segmental leaves narrow below the scope.
     deepest = max(cl.offset(n) + b.length for n, b in cl.branches.items() if b.node == n)
-    q_max = deepest - start_depth + margin
+    q_max = deepest - start_depth + margin + (breathing.amplitude if breathing is not None else 0.0)
     n_links = int(np.ceil((start_depth + q_max) / link_len))
     top = n_links * link_len - start_depth  # driver height above the entry at zero insertion
 
@@ -122,6 +129,7 @@ def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False) ->
 
     lumen_cls, wall_cls = spec.find_default("lumen"), spec.find_default("wall")
     branch_geoms: dict[str, str] = {}
+    slab_bodies: dict[int, mujoco.MjsBody] = {}
     for name in cl.branch_names:
         body = spec.worldbody.add_body(name=f"airway_{name}")
         vis = anatomy.visual.get(name)
@@ -136,8 +144,11 @@ def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False) ->
             branch_geoms[name] = geom.name
         tiles = anatomy.tiles.get(name)
         if tiles is not None:
-            for c, r, h in zip(tiles.centers, tiles.rotations, tiles.half_sizes):
-                body.add_geom(default=wall_cls, pos=c, quat=_quat(r), size=h)
+            slab_of = breathing.slab(tiles.centers) if breathing is not None else np.zeros(len(tiles), int)
+            for c, r, h, k in zip(tiles.centers, tiles.rotations, tiles.half_sizes, slab_of.tolist()):
+                if k > 0 and k not in slab_bodies:
+                    slab_bodies[k] = spec.worldbody.add_body(name=f"breathing_slab_{k}", mocap=True)
+                (slab_bodies[k] if k > 0 else body).add_geom(default=wall_cls, pos=c, quat=_quat(r), size=h)
 
     # Guide channel: six long boxes forming a hexagonal bore from the entry up past the driver.
     channel = spec.worldbody.add_body(name="guide_channel")
@@ -157,5 +168,6 @@ def build_scene(anatomy: Anatomy, texture_seed: int = 0, probe: bool = False) ->
         camera="tip",
         branch_geoms=branch_geoms,
         insertion_range=(0.0, q_max),
+        slabs={b.name: k for k, b in slab_bodies.items()},
     )
     return spec, layout

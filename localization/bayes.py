@@ -52,11 +52,15 @@ frames of strong evidence, and after 23 frames for the paper's entry (the siblin
 M_track = 5 frames, then gone), which is within the 15 to 26 frames the training labels lag; a
 dropout that ends within 22 frames leaves the location where it was (the "stay" evidence of the
 frames after it pulls the mass back). The tuning module picks the time constants among those whose
-delay matches the labels' (:func:`localization.tuning.entry_lag`), by accuracy. Retraction keeps the
-fast response (``miss_backward = 0.2``,
-``p_backward = 0.02``: two frames of a rise while retracting), because the simulator's retractions last
-two or three frames; the training sequences do not distinguish values of these two (their retractions
-are too short to register as a rise), so the fast, paper-like ones are kept.
+delay matches the labels' (:func:`localization.tuning.entry_lag`), by accuracy. Retraction needs about four frames of a
+rise while retracting (``miss_backward = 0.5``, ``p_backward = 0.02``), and a rise counts for
+``rise_window = 15`` frames. The first values (0.2 and 5 frames, two frames of evidence) came from the
+recorded sequences, whose retractions are short and steady; in closed loop (:mod:`agents.scripted`)
+the tip pauses, bends and creeps at branching points, and the flow reads "backward" on single frames
+while the lumen count flickers, which moved the estimate up the tree by mistake in 6 of 14 episodes
+of the nominal anatomy. The slower values fixed that and, on the recorded sets, raised BT from 84.0
+to 84.5 % (train) and 87.2 to 88.8 % (test; BT+D 90.3 to 91.6 %), with
+``python -m localization.evaluate --data data/sim/{train,test}``.
 
 Invariants: the belief sums to one, is finite, and moves at most one edge of the tree per frame (the
 likelihood is positive everywhere and only reweights the predicted mass, so no floor that would put
@@ -139,8 +143,8 @@ class TopologicalFilter:
         p_backward: float = 0.02,
         miss_strong: float = 0.8,
         miss_weak: float = 0.9,
-        miss_backward: float = 0.2,
-        rise_window: int = 5,
+        miss_backward: float = 0.5,
+        rise_window: int = 15,
         grandchild_strong: bool = True,
     ) -> None:
         widest = max(len(tree.children(n)) for n in tree.nodes)

@@ -207,8 +207,10 @@ class LumenDetector:
       simulator's ground truth keeps deep regions from 0.2%, and such a hole is a few pixels wide in
       its core box), at least ``min_fill`` of its bounding box (a disc fills 79%, a crescent or a
       diagonal streak much less) and is at most ``max_aspect`` times longer than wide (in units of the
-      frame's width and height). A lumen cut by the image border is elongated too, hence the
-      loose 3.
+      frame's width and height). A lumen cut by the image border, or seen obliquely while the tip
+      turns into a branch, is elongated too, hence the loose 4 (it was 3, which lost the left main
+      bronchus in closed loop each time the scope turned into it; 4 left precision / recall on the
+      test set at 86.8 / 85.5 % against 87.8 / 85.2 %, and raised the localizer's accuracy).
     * **Boxes too large**: the darkest cluster of the whole frame holds the deep hole and the shaded
       wall around it. The box of a component is the box of its *core*, the darker class of a 2-means
       (Otsu, :func:`otsu_level`) split of the component's own pixels: the deep part, which is what a
@@ -230,7 +232,7 @@ class LumenDetector:
     mask_level: int = 12
     work_size: int = 256
     min_fill: float = 0.4
-    max_aspect: float = 3.0
+    max_aspect: float = 4.0
     merge_fraction: float = 0.25
     core_boxes: bool = True
 

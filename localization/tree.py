@@ -238,6 +238,23 @@ class AirwayTree:
             k += 1
         return up[k - 1 :][::-1] + down[k:]
 
+    @cached_property
+    def _preorder(self) -> dict[str, int]:
+        order: dict[str, int] = {}
+        stack = [self.root]
+        while stack:
+            node = stack.pop()
+            order[node] = len(order)
+            stack.extend(reversed(self.children(node)))
+        return order
+
+    def left_of(self, a: str, b: str) -> bool:
+        """True when model node ``a`` lies left of ``b`` as seen with the scope upright (neither may be
+        an ancestor of the other: then they have no left-right order and this raises ValueError)."""
+        if self.is_ancestor(a, b) or self.is_ancestor(b, a):
+            raise ValueError(f"{a} and {b} lie on one path from the root; they have no left-right order")
+        return self._preorder[a] < self._preorder[b]
+
     def is_ancestor(self, ancestor: str, name: str) -> bool:
         """True when ``ancestor`` lies on the path from the root to ``name`` (a node is its own ancestor)."""
         return ancestor in self.path_from_root(name)

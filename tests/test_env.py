@@ -59,7 +59,7 @@ def test_aliases_and_bad_arguments() -> None:
 
 
 def _rollout(seed: int, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    env = BronchoscopyEnv("RMB", image_size=64)
+    env = BronchoscopyEnv("RMB", observation="image", image_size=64)
     obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
     frames, states = [obs], [env.data.qpos.copy()]
@@ -153,7 +153,7 @@ def test_info_and_reward_terms() -> None:
 
 
 def test_far_lumen_is_darker_than_the_near_wall() -> None:
-    env = BronchoscopyEnv("LB4+5")
+    env = BronchoscopyEnv("LB4+5", observation="image")
     frame, _ = env.reset(seed=0)
     gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY).astype(float)
     h, w = gray.shape

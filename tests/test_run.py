@@ -1,4 +1,4 @@
-"""The command line ``python -m envs.run``: exit codes, a playable MP4, a valid JSON summary."""
+"""The command line ``python -m envs.run``: exit codes, a playable MP4 with the overlay, a valid JSON summary."""
 
 from __future__ import annotations
 
@@ -18,17 +18,35 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 def test_run_writes_a_playable_video_and_summary(tmp_path) -> None:
     video, summary = tmp_path / "ep.mp4", tmp_path / "ep.json"
-    out = _run("--target", "RMB", "--max-steps", "400", "--video", str(video), "--json", str(summary), "--no-progress")
+    out = _run("--target", "RMB", "--policy", "oracle", "--max-steps", "400", "--video", str(video), "--json", str(summary),
+               "--no-progress")
     assert out.returncode == 0, out.stderr
     data = json.loads(summary.read_text())
-    assert data["target"] == "RMB" and data["success"] is True
+    assert data["target"] == "RMB" and data["success"] is True and data["policy"] == "oracle"
     assert data["nodes_visited"][0] == "TRA" and data["nodes_visited"][-1] == "RMB"
-    assert len(data["tip_positions"]) == data["steps"] + 1
+    assert len(data["tip_positions"]) == len(data["true_nodes"]) == data["steps"] + 1
+    assert len(data["wall_forces"]) == data["steps"]
     assert all(len(p) == 3 for p in data["tip_positions"])
     assert np.linalg.norm(np.subtract(data["tip_positions"][-1], data["tip_positions"][0])) > 0.05  # metres
+    assert data["estimated_nodes"] is None and data["localization_accuracy"] is None  # the oracle runs no localizer
+    assert 0.0 < data["spl"] <= 1.0 and 0.0 < data["shortest_path"] < data["start_distance"]
     frames = imageio.mimread(video, memtest=False)
-    assert len(frames) == data["steps"] + 1 and frames[0].shape == (256, 256, 3)
+    assert len(frames) == data["steps"] + 1
+    assert frames[0].shape == (256, 512, 3)  # camera beside the tree diagram
+    assert frames[0][:, 256:].mean() < frames[0][:, :256].mean()  # the dark diagram panel is there
     assert not list(tmp_path.glob(".*"))  # no temporary files left
+
+
+def test_scripted_run_scores_localization(tmp_path) -> None:
+    video, summary = tmp_path / "s.mp4", tmp_path / "s.json"
+    out = _run("--target", "LB4+5", "--max-steps", "30", "--video", str(video), "--json", str(summary), "--no-progress")
+    assert out.returncode in (0, 1), out.stderr
+    data = json.loads(summary.read_text())
+    assert data["policy"] == "scripted"
+    assert len(data["estimated_nodes"]) == data["steps"] + 1
+    assert set(data["estimated_nodes"]) <= set(AirwayTree.load().nodes)
+    assert 0.0 <= data["localization_accuracy"] <= 1.0
+    assert len(imageio.mimread(video, memtest=False)) == data["steps"] + 1
 
 
 def test_bad_target_exits_2_and_lists_valid_targets(tmp_path) -> None:
@@ -38,8 +56,18 @@ def test_bad_target_exits_2_and_lists_valid_targets(tmp_path) -> None:
     assert "Traceback" not in out.stderr and not (tmp_path / "x.json").exists()
 
 
+def test_missing_ppo_policy_exits_2_in_one_line(tmp_path) -> None:
+    missing = tmp_path / "none.zip"
+    out = _run("--target", "RMB", "--policy", "ppo", "--ppo", str(missing), "--json", str(tmp_path / "p.json"),
+               "--video", str(tmp_path / "p.mp4"), "--no-progress")
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and str(missing) in out.stderr and "Traceback" not in out.stderr
+    assert not list(tmp_path.iterdir())
+
+
 def test_unreached_target_exits_1(tmp_path) -> None:
     out = _run("--target", "RB9+10", "--policy", "random", "--max-steps", "20", "--json", str(tmp_path / "r.json"),
                "--video", str(tmp_path / "r.mp4"), "--no-progress")
     assert out.returncode == 1
-    assert json.loads((tmp_path / "r.json").read_text())["success"] is False
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["success"] is False and data["spl"] == 0.0 and data["shortest_path"] is None

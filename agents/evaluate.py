@@ -1,0 +1,283 @@
+"""Evaluate a navigation policy on unseen anatomies: ``python -m agents.evaluate --policy scripted``.
+
+Runs the policy from the upper trachea to every target (the 14 non-root nodes by default) in each
+evaluation anatomy (procedural seeds 101-110 by default; the PPO training anatomies
+``agents.train.DEFAULT_ANATOMIES`` are refused so that the numbers measure generalization) and prints a
+table per target plus an overall line: success rate, steps to reach, SPL (success weighted by shortest
+path over path taken: the airway distance from the start to the target's entry over the tip's path length),
+mean and max wall force, and localization accuracy along the way (fraction of frames whose estimated node
+is the true one; empty for policies that run no localizer unless ``--localize``). The same numbers, per
+episode and aggregated overall, per target and per anatomy, go to a JSON file, rewritten atomically after
+every episode so that ``--resume`` continues an interrupted run.
+
+Episodes are independent and deterministic per (anatomy, target, seed); ``--workers`` processes run them
+in parallel, each with one environment, through :func:`envs.run.run_episode` (the rollout of
+``python -m envs.run``). Exit status: 0 when every episode ran, 2 for bad arguments, 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from agents.policies import PPOPolicy, make_policy
+from envs.bronchoscopy_env import BronchoscopyEnv
+from envs.run import PER_STEP_KEYS, add_policy_arguments, episode_observation, run_episode
+
+EVAL_ANATOMIES = tuple(range(101, 111))
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What every episode of one evaluation shares (and a file must share for ``--resume`` to reuse it)."""
+
+    policy: str
+    ppo: str | None  # the policy file, for --policy ppo only
+    localize: bool
+    max_steps: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode: deterministic given the settings."""
+
+    anatomy: int | str
+    target: str
+
+
+class EpisodeRunner:
+    """Runs episodes in one process, keeping one environment (rebuilt when the anatomy changes)."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self._env: BronchoscopyEnv | None = None
+        self._anatomy: int | str | None = None
+
+    def __call__(self, episode: Episode) -> dict[str, Any]:
+        """The episode's row: its summary without the per-step lists, plus anatomy, seed and policy."""
+        s = self.settings
+        if self._env is None or self._anatomy != episode.anatomy:
+            self.close()
+            self._env = BronchoscopyEnv(episode.target, anatomy=episode.anatomy,
+                                        observation=episode_observation(s.policy, s.localize))
+            self._anatomy = episode.anatomy
+        self._env.set_target(episode.target)
+        policy = make_policy(s.policy, self._env, seed=s.seed, ppo_path=Path(s.ppo) if s.ppo else None)
+        summary = run_episode(self._env, policy, s.seed, s.max_steps)
+        row = {"anatomy": episode.anatomy, "seed": s.seed, "policy": s.policy}
+        row.update({k: v for k, v in summary.items() if k not in PER_STEP_KEYS})
+        return row
+
+    def close(self) -> None:
+        """Release the environment's renderer."""
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+
+_RUNNER: EpisodeRunner | None = None
+
+
+def _init_worker(settings: Settings) -> None:
+    """Pool initializer: one runner per worker process, one thread per library (the workers share the cores)."""
+    global _RUNNER
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    _RUNNER = EpisodeRunner(settings)
+
+
+def _run_in_worker(episode: Episode) -> dict[str, Any]:
+    assert _RUNNER is not None
+    return _RUNNER(episode)
+
+
+def _mean(values: Iterable[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate, steps, SPL, wall forces and localization accuracy over ``rows`` (episodes)."""
+    reached = [r for r in rows if r["success"]]
+    return {
+        "episodes": len(rows),
+        "success_rate": _mean(float(r["success"]) for r in rows),
+        "steps_mean": _mean(r["steps"] for r in rows),
+        "steps_to_reach_mean": _mean(r["steps"] for r in reached),
+        "spl": _mean(r["spl"] for r in rows),
+        "wall_force_mean": _mean(r["wall_force_mean"] for r in rows),
+        "wall_force_max": max((r["wall_force_max"] for r in rows), default=None),
+        "localization_accuracy": _mean(r["localization_accuracy"] for r in rows),
+    }
+
+
+def report(settings: Settings, anatomies: list[int | str], targets: list[str], rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The JSON document: settings, aggregates (overall, per target, per anatomy) and every episode row."""
+    order = {(a, t): i for i, (a, t) in enumerate((a, t) for a in anatomies for t in targets)}
+    rows = sorted(rows, key=lambda r: order[(r["anatomy"], r["target"])])
+    return {
+        **asdict(settings),
+        "anatomies": anatomies,
+        "targets": targets,
+        "complete": len(rows) == len(order),
+        "overall": aggregate(rows),
+        "per_target": {t: aggregate([r for r in rows if r["target"] == t]) for t in targets},
+        "per_anatomy": {str(a): aggregate([r for r in rows if r["anatomy"] == a]) for a in anatomies},
+        "episodes": rows,
+    }
+
+
+def format_table(doc: dict[str, Any]) -> str:
+    """The printed table: one line per target, then the overall line."""
+
+    def cell(v: float | None, fmt: str, scale: float = 1.0) -> str:
+        return "-" if v is None else format(scale * v, fmt)
+
+    head = f"{'target':<8} {'episodes':>8} {'success %':>9} {'steps*':>7} {'SPL':>5} {'F mean N':>8} {'F max N':>7} {'loc. acc. %':>11}"
+    lines = [head, "-" * len(head)]
+    items = [*doc["per_target"].items(), ("overall", doc["overall"])]
+    for i, (name, a) in enumerate(items):
+        if i == len(items) - 1:
+            lines.append("-" * len(head))
+        lines.append(f"{name:<8} {a['episodes']:>8d} {cell(a['success_rate'], '.1f', 100):>9} {cell(a['steps_to_reach_mean'], '.0f'):>7} "
+                     f"{cell(a['spl'], '.3f'):>5} {cell(a['wall_force_mean'], '.3f'):>8} {cell(a['wall_force_max'], '.2f'):>7} "
+                     f"{cell(a['localization_accuracy'], '.1f', 100):>11}")
+    lines.append("steps*: mean steps of the episodes that reached the target (30 steps = 1 s)")
+    return "\n".join(lines)
+
+
+def _parse_list(spec: str, parse: Any) -> list[Any]:
+    """Comma-separated items, each through ``parse``; ``A-B`` spans integer seeds. Duplicates dropped."""
+    out: list[Any] = []
+    for part in (p.strip() for p in spec.split(",")):
+        low, dash, high = part.partition("-")
+        items = range(int(low), int(high) + 1) if dash and low.isdigit() and high.isdigit() else [part] if part else []
+        for item in items:
+            value = parse(item)
+            if value not in out:
+                out.append(value)
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n\n")[0],
+                                epilog="Example: python -m agents.evaluate --policy oracle --anatomies 101-103 --targets RMB,LB4+5 --workers 2")
+    add_policy_arguments(p)
+    p.add_argument("--anatomies", default=f"{EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]}",
+                   help="evaluation anatomies: seeds or imported names, comma-separated, A-B for a span of seeds; "
+                        f"default {EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]} (PPO training anatomies are refused)")
+    p.add_argument("--targets", default="all", help="comma-separated targets, or 'all' (the 14 non-root nodes, default)")
+    p.add_argument("--max-steps", type=int, default=1800, help="step limit per episode (30 steps = 1 s), default 1800")
+    p.add_argument("--seed", type=int, default=0, help="episode seed, the same for every episode, default 0")
+    p.add_argument("--workers", type=int, default=2, help="parallel worker processes, one environment each, default 2")
+    p.add_argument("--json", type=Path, default=None, help="JSON results (default runs/evaluate_<policy>.json)")
+    p.add_argument("--resume", action="store_true", help="keep the episodes already in --json (same settings) and run the rest")
+    p.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from agents.train import DEFAULT_ANATOMIES
+    from envs.anatomy.registry import UnknownAnatomyError, load_anatomy, parse_anatomy
+    from localization.tree import AirwayTree, UnknownNodeError
+
+    def fail(message: str) -> int:
+        print(f"error: {message}", file=sys.stderr)
+        return 2
+
+    tree = AirwayTree.load()
+    try:
+        targets = list(tree.targets) if args.targets.strip() == "all" else _parse_list(args.targets, tree.resolve_target)
+        anatomies = _parse_list(args.anatomies, parse_anatomy)
+    except (UnknownNodeError, UnknownAnatomyError) as exc:
+        return fail(str(exc))
+    seen = [a for a in anatomies if a in DEFAULT_ANATOMIES]
+    if seen:
+        return fail(f"anatomies {', '.join(map(str, seen))} are PPO training anatomies (agents.train.DEFAULT_ANATOMIES = "
+                    f"{', '.join(map(str, DEFAULT_ANATOMIES))}); evaluate on unseen ones, e.g. the default "
+                    f"{EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]}")
+    if not anatomies or not targets:
+        return fail("--anatomies and --targets must name at least one each")
+    for name, value in (("--max-steps", args.max_steps), ("--workers", args.workers)):
+        if value < 1:
+            return fail(f"{name} must be >= 1, got {value}")
+    if args.policy == "ppo":
+        try:
+            PPOPolicy(args.ppo)
+        except FileNotFoundError as exc:
+            return fail(str(exc))
+
+    settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed)
+    json_path = args.json or Path("runs") / f"evaluate_{args.policy}.json"
+    wanted = [Episode(a, t) for a in anatomies for t in targets]
+    rows: list[dict[str, Any]] = []
+    if args.resume and json_path.is_file():
+        try:
+            previous = json.loads(json_path.read_text(encoding="utf-8"))
+            differ = [f.name for f in fields(Settings) if previous.get(f.name) != getattr(settings, f.name)]
+            old_rows = previous["episodes"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            return fail(f"cannot resume from {json_path}: not an evaluation file ({exc})")
+        if differ:
+            return fail(f"cannot resume from {json_path}: it was run with other {', '.join('--' + k.replace('_', '-') for k in differ)}")
+        keys = set(wanted)
+        rows = [r for r in old_rows if Episode(r["anatomy"], r["target"]) in keys]
+    done = {Episode(r["anatomy"], r["target"]) for r in rows}
+    todo = [e for e in wanted if e not in done]
+
+    from tqdm import tqdm
+
+    from envs.outputs import write_json
+
+    try:
+        for a in dict.fromkeys(e.anatomy for e in todo):  # build missing caches here, so workers never race on one
+            load_anatomy(a, tree)
+    except UnknownAnatomyError as exc:
+        return fail(str(exc))
+
+    bar = tqdm(total=len(wanted), initial=len(rows), disable=args.no_progress, unit="episode", dynamic_ncols=True, file=sys.stderr)
+
+    def finished(row: dict[str, Any]) -> None:
+        rows.append(row)
+        write_json(json_path, report(settings, anatomies, targets, rows))
+        bar.update(1)
+        bar.set_postfix_str(f"reached {sum(r['success'] for r in rows)}/{len(rows)}  last {row['target']}@{row['anatomy']}")
+
+    workers = min(args.workers, len(todo))
+    try:
+        if workers <= 1:
+            runner = EpisodeRunner(settings)
+            for episode in todo:
+                finished(runner(episode))
+            runner.close()
+        else:
+            with multiprocessing.get_context("spawn").Pool(workers, _init_worker, (settings,)) as pool:
+                for row in pool.imap_unordered(_run_in_worker, todo):
+                    finished(row)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"interrupted: {len(rows)} of {len(wanted)} episodes saved in {json_path}; --resume runs the rest", file=sys.stderr)
+        return 130
+    bar.close()
+    doc = report(settings, anatomies, targets, rows)
+    write_json(json_path, doc)
+    print(f"{args.policy} on anatomies {', '.join(map(str, anatomies))}, max {args.max_steps} steps, seed {args.seed}")
+    print(format_table(doc))
+    print(f"results: {json_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""The navigation policies by name: what ``--policy`` means in every command line.
+
+A policy is anything with ``reset()`` (at each episode start) and ``act(observation) -> action``. The
+scripted and PPO policies read only the topological observation (the localizer's estimate); the oracle
+reads simulator ground truth through the environment it was given (privileged, for reference and data);
+the random policy draws from the action space.
+
+| name     | observation it needs | what it is                                                     |
+|----------|----------------------|----------------------------------------------------------------|
+| scripted | topological          | :class:`agents.scripted.ScriptedPolicy`                        |
+| ppo      | topological          | PPO (stable-baselines3) loaded from ``agents/weights/ppo.zip`` |
+| oracle   | any (privileged)     | :class:`agents.oracle.OraclePolicy`                            |
+| random   | any                  | uniform actions from the episode seed                          |
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from envs.bronchoscopy_env import BronchoscopyEnv
+
+POLICIES = ("scripted", "ppo", "oracle", "random")
+DEFAULT_PPO = Path(__file__).resolve().parent / "weights" / "ppo.zip"
+
+
+class Policy(Protocol):
+    def reset(self) -> None: ...
+
+    def act(self, observation: Any) -> np.ndarray: ...
+
+
+class _Oracle:
+    """The privileged oracle behind the common interface (it ignores the observation)."""
+
+    def __init__(self, env: BronchoscopyEnv) -> None:
+        from agents.oracle import OraclePolicy
+
+        self._oracle = OraclePolicy(env)
+
+    def reset(self) -> None:
+        self._oracle.reset()
+
+    def act(self, observation: Any) -> np.ndarray:
+        return self._oracle.act()
+
+
+class _Random:
+    """Uniform actions; :meth:`seed` fixes the stream (the episode seed)."""
+
+    def __init__(self, env: BronchoscopyEnv) -> None:
+        self._space = env.action_space
+
+    def seed(self, seed: int) -> None:
+        self._space.seed(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation: Any) -> np.ndarray:
+        return self._space.sample()
+
+
+class PPOPolicy:
+    """A trained stable-baselines3 PPO policy, deterministic (the distribution's mean).
+
+    A policy trained with its previous action in the observation (:class:`agents.train.WithPreviousAction`)
+    gets it here from its own last action.
+    """
+
+    def __init__(self, path: Path = DEFAULT_PPO) -> None:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"no PPO policy at {path}; train one with `python -m agents.train --out {path}`")
+        from stable_baselines3 import PPO
+
+        from agents.train import WithPreviousAction
+
+        self.model = PPO.load(path, device="cpu")
+        self._memory = WithPreviousAction.KEY in getattr(self.model.observation_space, "spaces", {})
+        self.reset()
+
+    def reset(self) -> None:
+        self._last = np.zeros(self.model.action_space.shape, dtype=np.float32)
+
+    def act(self, observation: Any) -> np.ndarray:
+        from agents.train import with_previous_action
+
+        if self._memory:
+            observation = with_previous_action(observation, self._last)
+        action, _ = self.model.predict(observation, deterministic=True)
+        self._last = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        return self._last
+
+
+def observation_for(policy: str) -> str:
+    """The observation mode an environment must use for ``policy``."""
+    return "topological" if policy in ("scripted", "ppo") else "state"
+
+
+def make_policy(name: str, env: BronchoscopyEnv, *, seed: int = 0, ppo_path: Path | None = None) -> Policy:
+    """The policy registered under ``name`` for ``env``; an unknown name lists the valid ones."""
+    if name == "scripted":
+        from agents.scripted import ScriptedPolicy
+
+        return ScriptedPolicy(env.tree)
+    if name == "ppo":
+        return PPOPolicy(ppo_path or DEFAULT_PPO)
+    if name == "oracle":
+        return _Oracle(env)
+    if name == "random":
+        policy = _Random(env)
+        policy.seed(seed)
+        return policy
+    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICIES)}")

@@ -1,0 +1,593 @@
+"""Appearance randomization: the ways one bronchoscope video differs from another, seeded and switchable.
+
+A localizer that works on the simulator's clean frames must also work on real scopes, whose images differ
+in light, optics, sensor and the state of the mucosa. :class:`AppearanceConfig` picks a level (``none``,
+``mild``, ``strong``) and switches each factor on or off; :class:`Appearance` applies it. Some factors
+change the MuJoCo model once per episode (at ``reset``), the others post-process every rendered frame:
+
+| factor       | when      | what changes                                                                  |
+|--------------|-----------|-------------------------------------------------------------------------------|
+| light        | episode   | tip light intensity (``light_diffuse``) and inverse-square falloff (``light_attenuation``) |
+| mucosa       | episode   | mucosa colour (material ``rgba`` tint), a new texture (new texture seed) and its contrast |
+| specular     | frame     | per-pixel specular highlights of the wet wall, of a drawn strength and shininess |
+| mucus        | episode   | darker wet patches painted into the textures, and clusters of small bubbles (spheres on the wall with a sharp specular highlight) |
+| blur         | frame     | motion blur from the scope's actual motion during the exposure                |
+| distortion   | episode + frame | barrel lens distortion                                                  |
+| vignetting   | episode + frame | lens falloff towards the image circle's edge                             |
+| exposure     | frame     | auto-exposure: a gain servo that holds the mean brightness, as real scopes do  |
+| noise        | frame     | sensor noise: shot noise (variance proportional to the signal) plus read noise, both amplified by the exposure gain |
+| mask         | episode + frame | the scope's black round or octagonal image mask                          |
+
+Frame processing follows the light path: highlights (scene), blur (during the exposure), distortion and
+vignetting (optics), exposure gain and noise (sensor), quantization, mask (video processor).
+
+Why highlights are added per frame rather than by raising the materials' ``specular``: MuJoCo's classic
+renderer lights per vertex, and on the decimated wall (a vertex every ~2 mm) its specular term is
+interpolated away; raising it changes frames by a grey level or two. Real wet mucosa shows glints wherever
+it faces the scope. With the light beside the camera, Blinn-Phong's half vector is the view direction, so
+a glint is ``strength * L_spec * (n.v)^(128 shininess) * falloff(d) * spot``: ``d`` per pixel from a depth
+render, ``n`` the lumen field's smooth normal (``anatomy.field``, so cartilage-ring relief shines too) at
+the surface points of a 32 x 32 grid of pixels. In a straight tube seen along its axis no wall faces the
+scope, so there are glints only on carinas, ring ridges, bends and walls the tip turns to. The depth comes from
+the frame's own render (its depth buffer), so glints cost no second render.
+
+``none`` changes nothing: the environment's frames stay byte-identical and no random number is drawn.
+
+Determinism: everything is drawn from one generator per episode, seeded from the environment's episode
+RNG (so from ``reset(seed=)``) and :attr:`AppearanceConfig.seed`. The appearance draw comes after every
+other reset draw, so the motion of an episode does not depend on its appearance, and ``seed`` alone
+varies the looks of one fixed motion. The numbers of each level are in :data:`LEVELS` with their reasons.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import mujoco
+import numpy as np
+
+from envs.anatomy.texture import mucosa_texture
+from envs.camera import HIDDEN_GROUP, SHOWN_GROUP, TipCamera
+from envs.scene import RING_COUNT, TEXTURE_SIZE
+
+if TYPE_CHECKING:
+    from envs.anatomy.model import Anatomy
+    from envs.breathing import Breathing
+
+FACTORS = ("light", "mucosa", "specular", "mucus", "blur", "distortion", "vignetting", "exposure", "noise", "mask")
+LEVEL_NAMES = ("none", "mild", "strong")
+TEXTURES = {"mucosa": 0, "mucosa_ringed": RING_COUNT}  # texture name -> cartilage rings (as envs.scene builds them)
+LIGHT = "tip_light"  # the light envs.scene mounts on the tip
+GLINT_GRID = 32  # wall normals are looked up on this many rows and columns and interpolated (they vary smoothly)
+BUBBLE_CULL = 0.04  # bubbles farther than this (m) are not drawn: at 40 mm a 0.3 mm bubble is under 2 px
+
+
+@dataclass(frozen=True)
+class LevelParams:
+    """The ranges one level draws from (uniform unless stated); the reasons are the field comments."""
+
+    # Tip light: LED drive and fibre bundles differ between scopes and age; the falloff coefficient
+    # (log-uniform) changes how fast the wall darkens with distance. Auto-exposure then compensates part.
+    light_gain: tuple[float, float]
+    falloff_gain: tuple[float, float]
+    # Mucosa: pale pink to inflamed red; each channel of the material tint is scaled within [1 - tint, 1]
+    # and the texture contrast around its mean by ``texture_contrast``.
+    tint: float
+    texture_contrast: tuple[float, float]
+    # Wetness: highlight strength (1 = the light's full specular colour on a wall facing the camera) and
+    # shininess (MuJoCo's units: exponent 128 * shininess; the scene's materials use 0.55-0.6).
+    highlight: tuple[float, float]
+    shininess: tuple[float, float]
+    # Mucus: darker wet patches per texture (count, peak darkening, radius in texture pixels; one pixel of
+    # the 512 texture is about 0.1 mm of tracheal wall), bubble clusters over the whole airway, bubbles per
+    # cluster and bubble radius (m; bubbles in airway mucus are a tenth to half a millimetre across).
+    patches: int
+    patch_depth: tuple[float, float]
+    patch_radius: tuple[float, float]
+    bubble_clusters: int
+    bubbles_per_cluster: tuple[int, int]
+    bubble_radius: tuple[float, float]
+    # Motion blur: exposure time as a fraction of the 1/30 s frame interval (dim airways need long
+    # exposures; 1.0 is a shutter open for the whole frame).
+    exposure_fraction: tuple[float, float]
+    # Barrel distortion coefficient k (r_u = r_d (1 + k r_d^2) / (1 + k), r = 1 at the frame edge): wide-angle
+    # endoscope optics bend straight lines visibly; k = 0.25 magnifies the centre by 1.25.
+    distortion: tuple[float, float]
+    # Vignetting: brightness at the frame's edge (r = 1, mid-side) relative to its centre, cos^4-like.
+    vignetting_edge: tuple[float, float]
+    # Auto-exposure: the mean grey level (0-255, inside the mask; nominal frames average 80-110) it holds, the gain limits, and the
+    # fraction of the remaining error corrected per frame (0.3: 90 % in 7 frames, about 0.2 s, as fast as
+    # scope video processors settle).
+    exposure_target: tuple[float, float]
+    exposure_gain: tuple[float, float]
+    exposure_rate: float
+    # Sensor noise, grey levels: shot noise variance = shot * gain * signal, read noise std = read * gain.
+    # shot 0.05 is 2.5 levels at mid grey and unit gain, 0.15 is 4.4: the few grey levels of noise of the
+    # 1-2 um pixels of chip-on-tip endoscope sensors; at the top exposure gain it doubles, as dim video does.
+    shot: tuple[float, float]
+    read: tuple[float, float]
+    # Image mask: diameter of the round field of view relative to the frame width (above 1 only the
+    # corners are black), probability of an octagonal mask instead, and its corner cut (fraction of side).
+    mask_diameter: tuple[float, float]
+    octagon: float
+    octagon_cut: tuple[float, float]
+
+
+LEVELS: dict[str, LevelParams] = {
+    "mild": LevelParams(
+        light_gain=(0.85, 1.15), falloff_gain=(0.8, 1.25), tint=0.06, texture_contrast=(0.9, 1.1),
+        highlight=(0.2, 0.6), shininess=(0.3, 0.6),
+        patches=3, patch_depth=(0.15, 0.3), patch_radius=(10.0, 25.0),
+        bubble_clusters=4, bubbles_per_cluster=(1, 4), bubble_radius=(0.0001, 0.0003),
+        exposure_fraction=(0.3, 0.6), distortion=(0.03, 0.1), vignetting_edge=(0.75, 0.9),
+        exposure_target=(75.0, 100.0), exposure_gain=(0.6, 1.8), exposure_rate=0.3,
+        shot=(0.02, 0.05), read=(0.5, 1.5),
+        mask_diameter=(1.05, 1.2), octagon=0.0, octagon_cut=(0.15, 0.15),
+    ),
+    "strong": LevelParams(
+        light_gain=(0.65, 1.4), falloff_gain=(0.6, 1.7), tint=0.15, texture_contrast=(0.7, 1.3),
+        highlight=(0.1, 1.2), shininess=(0.15, 0.8),
+        patches=8, patch_depth=(0.2, 0.45), patch_radius=(12.0, 40.0),
+        bubble_clusters=12, bubbles_per_cluster=(2, 6), bubble_radius=(0.0001, 0.00045),
+        exposure_fraction=(0.6, 1.0), distortion=(0.1, 0.25), vignetting_edge=(0.55, 0.8),
+        exposure_target=(60.0, 120.0), exposure_gain=(0.4, 3.0), exposure_rate=0.3,
+        shot=(0.05, 0.15), read=(1.0, 3.0),
+        mask_diameter=(0.95, 1.15), octagon=0.5, octagon_cut=(0.12, 0.22),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class AppearanceConfig:
+    """A level (``none``, ``mild``, ``strong``), a switch per factor (all on by default) and a seed.
+
+    ``AppearanceConfig("strong", noise=False)`` is strong without sensor noise; :meth:`only` keeps one
+    factor; :meth:`parse` reads the command-line form ``LEVEL`` or ``LEVEL:FACTOR,FACTOR``.
+    """
+
+    level: str = "none"
+    light: bool = True
+    mucosa: bool = True
+    specular: bool = True
+    mucus: bool = True
+    blur: bool = True
+    distortion: bool = True
+    vignetting: bool = True
+    exposure: bool = True
+    noise: bool = True
+    mask: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.level not in LEVEL_NAMES:
+            raise ValueError(f"unknown appearance level {self.level!r}; valid levels: {', '.join(LEVEL_NAMES)}")
+
+    @property
+    def factors(self) -> frozenset[str]:
+        """The factors in effect (none at level ``none``)."""
+        return frozenset() if self.level == "none" else frozenset(f for f in FACTORS if getattr(self, f))
+
+    @classmethod
+    def only(cls, level: str, *factors: str, seed: int = 0) -> AppearanceConfig:
+        """``level`` with just ``factors`` switched on."""
+        bad = [f for f in factors if f not in FACTORS]
+        if bad:
+            raise ValueError(f"unknown appearance factor {bad[0]!r}; valid factors: {', '.join(FACTORS)}")
+        return cls(level, seed=seed, **{f: f in factors for f in FACTORS})
+
+    @classmethod
+    def parse(cls, text: str) -> AppearanceConfig:
+        """``LEVEL`` (every factor) or ``LEVEL:FACTOR,FACTOR`` (only those), e.g. ``strong:noise,blur``."""
+        level, _, factors = text.partition(":")
+        return cls.only(level, *[f.strip() for f in factors.split(",") if f.strip()]) if factors else cls(level)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"level": self.level, "factors": sorted(self.factors), "seed": self.seed}
+
+
+def appearance_arg(text: str) -> AppearanceConfig:
+    """argparse ``type=`` for ``--appearance LEVEL[:FACTOR,...]`` (a bad value is a one-line usage error)."""
+    try:
+        return AppearanceConfig.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+APPEARANCE_HELP = (f"appearance randomization: {'|'.join(LEVEL_NAMES)}, optionally with only some factors "
+                   f"as LEVEL:FACTOR,... (factors: {', '.join(FACTORS)}); default none")
+
+
+def as_config(appearance: str | AppearanceConfig) -> AppearanceConfig:
+    """A config from a level name (or ``LEVEL:FACTOR,...``) or a config."""
+    if isinstance(appearance, AppearanceConfig):
+        return appearance
+    if not isinstance(appearance, str):
+        raise ValueError(f"appearance must be a level name ({', '.join(LEVEL_NAMES)}) or an AppearanceConfig, got {appearance!r}")
+    return AppearanceConfig.parse(appearance)
+
+
+@dataclass
+class EpisodeDraw:
+    """What one episode drew (recorded in ``meta.json``); fields of switched-off factors keep their neutral values."""
+
+    light_gain: float = 1.0
+    falloff_gain: float = 1.0
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    texture_seed: int | None = None
+    texture_contrast: float = 1.0
+    highlight: float = 0.0
+    shininess: float = 0.0
+    patches: int = 0
+    bubbles: int = 0
+    exposure_fraction: float = 0.0
+    distortion: float = 0.0
+    vignetting_edge: float = 1.0
+    exposure_target: float | None = None
+    shot: float = 0.0
+    read: float = 0.0
+    mask: str | None = None
+    mask_size: float = 0.0
+
+
+def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    return float(rng.uniform(*bounds))
+
+
+class Appearance:
+    """Applies one :class:`AppearanceConfig` to an environment's model and frames.
+
+    Lifecycle (what :class:`~envs.bronchoscopy_env.BronchoscopyEnv` calls): :meth:`extend_scene` on the spec
+    before compiling (adds the bubble spheres), :meth:`attach` to the compiled model, :meth:`reset` at each
+    episode start, :meth:`render` for each frame (in place of ``camera.render``); :meth:`warp` maps label
+    images (segmentation, depth) through the same geometry as the frames.
+    """
+
+    def __init__(self, config: AppearanceConfig) -> None:
+        self.config = config
+        self.factors = config.factors
+        self.params = LEVELS.get(config.level)
+        self.draw = EpisodeDraw()
+        self._rng: np.random.Generator | None = None
+        self._bubble_ids = self._bubbles_active = np.zeros(0, dtype=int)
+        self._gain: float | None = None  # auto-exposure state
+        self._prev_pose: tuple[np.ndarray, np.ndarray] | None = None  # camera at the last frame (motion blur)
+        self._maps_for: tuple[int, int] | None = None  # frame size the pixel maps were made for
+
+    @property
+    def active(self) -> bool:
+        return bool(self.factors)
+
+    # ------------------------------------------------------------------ set-up
+    def extend_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the bubble spheres (only with ``mucus``): as many as the level can draw, placed at reset."""
+        if "mucus" not in self.factors:
+            return
+        p = self.params
+        spec.add_material(name="bubble", rgba=[0.95, 0.95, 0.92, 0.35], specular=1.0, shininess=1.0, reflectance=0.0)
+        # Spheres are the only primitives drawn; 16 x 10 facets look round at a few pixels and cost a third of the default.
+        spec.visual.quality.numslices, spec.visual.quality.numstacks = 16, 10
+        body = spec.worldbody.add_body(name="mucus")
+        for k in range(p.bubble_clusters * p.bubbles_per_cluster[1]):
+            # Placed off the body origin: a geom created at its body's frame is compiled as moving with the
+            # body, and its position could not be changed afterwards.
+            body.add_geom(name=f"bubble_{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[p.bubble_radius[0], 0, 0],
+                          pos=[0.0, 0.0, 1.0], contype=0, conaffinity=0, mass=0.0, group=HIDDEN_GROUP, material="bubble")
+
+    def attach(self, model: mujoco.MjModel, anatomy: Anatomy, camera: str, breathing: Breathing | None = None) -> None:
+        """Bind to the compiled model (and the airway's :class:`envs.breathing.Breathing`, whose motion the
+        bubbles and the blur follow); remembers the nominal values every episode's draws scale."""
+        self.model, self.anatomy, self.camera, self._breathing = model, anatomy, camera, breathing
+        self._light = model.light(LIGHT).id
+        self._diffuse = model.light_diffuse[self._light].copy()
+        self._specular_light = model.light_specular[self._light].copy()
+        self._attenuation = model.light_attenuation[self._light].copy()
+        self._mats = [model.material(n).id for n in TEXTURES]
+        self._mat_rgba = model.mat_rgba[self._mats].copy()
+        self._tex = {n: model.texture(n).id for n in TEXTURES}
+        self._tex_nominal = {n: self._texture(t).copy() for n, t in self._tex.items()}
+        if "mucus" in self.factors:
+            self._bubble_ids = np.array([model.geom(f"bubble_{k}").id for k in range(self.params.bubble_clusters * self.params.bubbles_per_cluster[1])])
+            verts = [m.vertices for m in anatomy.visual.values()]
+            norms = [m.normals for m in anatomy.visual.values()]
+            self._wall = np.concatenate(verts), np.concatenate(norms)  # normals point into the lumen
+        self._fovy = math.radians(float(model.cam_fovy[model.camera(camera).id]))
+
+    def _texture(self, texid: int) -> np.ndarray:
+        m = self.model
+        h, w, c = int(m.tex_height[texid]), int(m.tex_width[texid]), int(m.tex_nchannel[texid])
+        a = int(m.tex_adr[texid])
+        return m.tex_data[a : a + h * w * c].reshape(h, w, c)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, np_random: np.random.Generator, camera: TipCamera | None) -> None:
+        """Draw this episode's appearance and apply it to the model (and to ``camera``'s GL textures)."""
+        if not self.active:
+            return
+        self._rng = rng = np.random.default_rng([self.config.seed, int(np_random.integers(2**63))])
+        p, on, d = self.params, self.factors, EpisodeDraw()
+        m = self.model
+        if "light" in on:
+            d.light_gain = _uniform(rng, p.light_gain)
+            d.falloff_gain = float(np.exp(rng.uniform(*np.log(p.falloff_gain))))
+        m.light_diffuse[self._light] = self._diffuse * d.light_gain
+        m.light_specular[self._light] = self._specular_light * d.light_gain
+        m.light_attenuation[self._light] = self._attenuation * [1.0, 1.0, d.falloff_gain]
+        if "mucosa" in on:
+            d.tint = tuple(float(x) for x in rng.uniform(1.0 - p.tint, 1.0, 3))
+            d.texture_seed = int(rng.integers(1, 2**31))
+            d.texture_contrast = _uniform(rng, p.texture_contrast)
+        m.mat_rgba[self._mats, :3] = self._mat_rgba[:, :3] * np.array(d.tint)
+        if "specular" in on:
+            d.highlight, d.shininess = _uniform(rng, p.highlight), _uniform(rng, p.shininess)
+        if on & {"mucosa", "mucus"}:
+            self._paint_textures(rng, d, camera)
+        if "mucus" in on:
+            self._place_bubbles(rng, d)
+        if "blur" in on:
+            d.exposure_fraction = _uniform(rng, p.exposure_fraction)
+        if "distortion" in on:
+            d.distortion = _uniform(rng, p.distortion)
+        if "vignetting" in on:
+            d.vignetting_edge = _uniform(rng, p.vignetting_edge)
+        if "exposure" in on:
+            d.exposure_target = _uniform(rng, p.exposure_target)
+        if "noise" in on:
+            d.shot, d.read = _uniform(rng, p.shot), _uniform(rng, p.read)
+        if "mask" in on:
+            d.mask = "octagon" if rng.uniform() < p.octagon else "round"
+            d.mask_size = _uniform(rng, p.octagon_cut if d.mask == "octagon" else p.mask_diameter)
+        self.draw = d
+        self._gain = None
+        self._prev_pose = None
+        self._maps_for = None
+
+    def _paint_textures(self, rng: np.random.Generator, d: EpisodeDraw, camera: TipCamera | None) -> None:
+        """New mucosa textures (``mucosa``) and darker wet patches (``mucus``), written into the model."""
+        p = self.params
+        if "mucus" in self.factors:
+            d.patches = p.patches
+        for name, texid in self._tex.items():
+            if d.texture_seed is not None:
+                img = mucosa_texture(d.texture_seed, size=TEXTURE_SIZE, rings=TEXTURES[name]).astype(np.float32)
+                mean = img.reshape(-1, 3).mean(axis=0)
+                img = mean + d.texture_contrast * (img - mean)
+            else:
+                img = self._tex_nominal[name].astype(np.float32)
+            for _ in range(d.patches):
+                img *= 1.0 - _wrapped_blob(rng, img.shape[0], _uniform(rng, p.patch_radius), _uniform(rng, p.patch_depth))[..., None] * [0.9, 1.0, 1.0]
+            self._texture(texid)[:] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            if camera is not None:
+                camera.upload_texture(texid)
+
+    def _place_bubbles(self, rng: np.random.Generator, d: EpisodeDraw) -> None:
+        """Clusters of small spheres on the wall, a third of each one's diameter sunk into it.
+
+        A cluster's centre is a random vertex of the visual wall; its bubbles are scattered over a 1.5 mm
+        disc in the wall's tangent plane there and put back onto the wall along the lumen field's normal
+        (one Newton step on the signed distance: the wall bends little over 1.5 mm).
+        """
+        p, m = self.params, self.model
+        verts, norms = self._wall
+        field = self.anatomy.field
+        m.geom_group[self._bubble_ids] = HIDDEN_GROUP
+        placed = []
+        for _ in range(p.bubble_clusters):
+            v = int(rng.integers(len(verts)))
+            n = norms[v] / np.linalg.norm(norms[v])
+            t1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+            t1 /= np.linalg.norm(t1)
+            t2 = np.cross(n, t1)
+            count = int(rng.integers(p.bubbles_per_cluster[0], p.bubbles_per_cluster[1] + 1))
+            radius, angle = 0.0015 * np.sqrt(rng.uniform(size=count)), rng.uniform(0.0, 2.0 * np.pi, count)
+            pts = verts[v] + (radius * np.cos(angle))[:, None] * t1 + (radius * np.sin(angle))[:, None] * t2
+            outward = field.gradient(pts)
+            pts = pts - field.sample(pts)[:, None] * outward
+            for q, out in zip(pts, outward):
+                placed.append((q, out, _uniform(rng, p.bubble_radius)))
+        for gid, (q, out, r) in zip(self._bubble_ids, placed):
+            m.geom_size[gid, 0] = m.geom_rbound[gid] = r
+            m.geom_pos[gid] = q - out * (r / 3.0)
+            m.geom_group[gid] = SHOWN_GROUP
+        d.bubbles = len(placed)
+        self._bubbles_active = self._bubble_ids[: len(placed)]
+
+    # ------------------------------------------------------------------ frames
+    def _geometry(self, h: int, w: int) -> None:
+        """Per-episode pixel maps for this frame size: distortion remap, vignetting and mask."""
+        d = self.draw
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+        self._grid = xs, ys
+        cx, cy, half = (w - 1) / 2.0, (h - 1) / 2.0, w / 2.0
+        nx, ny = (xs - cx) / half, (ys - cy) / half
+        r2 = nx * nx + ny * ny
+        f = 0.5 * h / math.tan(0.5 * self._fovy)
+        self._secant = np.sqrt(1.0 + ((xs - cx) ** 2 + (ys - cy) ** 2) / f**2)  # 1 / cos(angle off the axis)
+        m, light = self.model, self._light
+        cos = 1.0 / self._secant
+        cone = cos >= math.cos(math.radians(m.light_cutoff[light]))
+        self._spot = np.where(cone, cos ** m.light_exponent[light], 0.0).astype(np.float32) * np.float32(d.highlight * 255.0)
+        iy, ix = (np.linspace(0, n - 1, GLINT_GRID).round().astype(int) for n in (h, w))
+        gx, gy = np.meshgrid((ix - cx) / f, -(iy - cy) / f)
+        self._glint_grid = iy, ix, np.stack([gx, gy, -np.ones_like(gx)], axis=-1)  # camera-frame rays, unit depth
+        self._maps = None
+        if d.distortion > 0.0:
+            scale = (1.0 + d.distortion * r2) / (1.0 + d.distortion)
+            self._maps = ((cx + nx * scale * half).astype(np.float32), (cy + ny * scale * half).astype(np.float32))
+        a = d.vignetting_edge ** -0.5 - 1.0  # (1 + a r^2)^-2 = edge at r = 1, a cos^4-like profile
+        self._vignette = ((1.0 + a * r2) ** -2).astype(np.float32)[..., None] if d.vignetting_edge < 1.0 else None
+        self._mask = None
+        if d.mask is not None:
+            ss = 4  # drawn at 4x and averaged: a one-pixel soft edge like a real mask's
+            canvas = np.zeros((h * ss, w * ss), np.uint8)
+            if d.mask == "round":
+                cv2.circle(canvas, (int(cx * ss + ss / 2), int(cy * ss + ss / 2)), int(d.mask_size * w * ss / 2), 255, -1)
+            else:
+                c = d.mask_size * w * ss
+                W, H = w * ss - 1, h * ss - 1
+                poly = np.array([[c, 0], [W - c, 0], [W, c], [W, H - c], [W - c, H], [c, H], [0, H - c], [0, c]], np.int32)
+                cv2.fillConvexPoly(canvas, poly, 255)
+            self._mask = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)[..., None] / 255.0
+        self._maps_for = (h, w)
+
+    def _motion_flow(self, h: int, w: int, pose: tuple[np.ndarray, np.ndarray], radius: float) -> np.ndarray | None:
+        """Pixel displacement (h, w, 2) from where each pixel's scene point was one frame ago to where it is now.
+
+        Depth comes from a tube model: a camera on the axis of a tube of the local lumen radius R sees, at
+        normalized image radius rho, the wall at depth R / rho (the lumen centre is far and does not move).
+        Computed on a 17 x 17 grid and interpolated (the flow of a rigid motion is smooth).
+        """
+        if self._prev_pose is None:
+            return None
+        (pp, rp), (pc, rc) = self._prev_pose, pose
+        f = 0.5 * h / math.tan(0.5 * self._fovy)
+        gy, gx = np.meshgrid(np.linspace(0, h - 1, 17), np.linspace(0, w - 1, 17), indexing="ij")
+        x, y = (gx - (w - 1) / 2) / f, -(gy - (h - 1) / 2) / f
+        depth = radius / np.maximum(np.hypot(x, y), radius / 0.08)  # the far lumen at most 80 mm away
+        cam_pts = np.stack([x * depth, y * depth, -depth], axis=-1)
+        world = pp + cam_pts @ rp.T
+        now = (world - pc) @ rc
+        ahead = -now[..., 2]
+        valid = ahead > 1e-4
+        u = np.where(valid, (w - 1) / 2 + f * now[..., 0] / np.maximum(ahead, 1e-4), gx)
+        v = np.where(valid, (h - 1) / 2 - f * now[..., 1] / np.maximum(ahead, 1e-4), gy)
+        flow = np.stack([u - gx, v - gy], axis=-1).astype(np.float32)
+        return cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)  # (h, w, 2): x and y displacement
+
+    def _blur(self, img: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        """Average of the frame sampled along the last ``exposure_fraction`` of each pixel's motion.
+
+        2^k samples, spaced so that they span the smear, by k rounds of averaging the image with itself
+        shifted by the doubling step (k remaps instead of 2^k; the flow of a rigid motion varies slowly, so
+        shifting a shifted average lands where direct samples would). Up to 16 samples: smears longer than
+        16 pixels keep gaps narrower than their own length / 15.
+        """
+        e = self.draw.exposure_fraction
+        length = float(np.abs(flow).max()) * e
+        if length < 0.5:
+            return img
+        rounds = min(4, max(1, math.ceil(math.log2(length + 1.0))))
+        step = e / (2**rounds - 1)
+        xs, ys = self._grid
+        fx, fy = cv2.split(flow)
+        for j in range(rounds):
+            s = step * 2**j
+            shifted = cv2.remap(img, cv2.scaleAdd(fx, s, xs), cv2.scaleAdd(fy, s, ys), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            img = cv2.addWeighted(img, 0.5, shifted, 0.5, 0.0)
+        return img
+
+    def _highlights(self, img: np.ndarray, depth: np.ndarray, data: mujoco.MjData) -> np.ndarray:
+        """Add the wet wall's specular glints (see the module docstring for the model)."""
+        m, d, light = self.model, self.draw, self._light
+        h, w = depth.shape
+        cam = data.cam(self.camera)
+        iy, ix, rays = self._glint_grid
+        z = depth[iy[:, None], ix[None, :]]
+        world = cam.xpos + (rays * z[..., None]) @ cam.xmat.reshape(3, 3).T
+        rest = world.reshape(-1, 3) if self._breathing is None else self._breathing.to_rest(world.reshape(-1, 3))
+        outward = self.anatomy.field.gradient(rest).reshape(world.shape)  # zero beyond the airway (background)
+        view = cam.xpos - world
+        n_dot_v = np.clip(-(outward * view).sum(axis=-1) / np.linalg.norm(view, axis=-1), 0.0, 1.0)
+        shine = cv2.resize((n_dot_v ** (128.0 * d.shininess)).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        dist = depth * self._secant  # along the ray: the light sits beside the camera
+        c, lin, q = m.light_attenuation[light]
+        glint = self._spot * shine / (c + lin * dist + q * dist * dist)
+        return img + glint[..., None].astype(np.float32) * m.light_specular[light].astype(np.float32)
+
+    def render(self, camera: TipCamera, data: mujoco.MjData) -> np.ndarray:
+        """The tip camera's frame as this episode's scope shows it (exactly ``camera.render`` at level none)."""
+        self._pose_bubbles(data)
+        frame = camera.render(data)
+        if not self.active:
+            return frame
+        h, w = frame.shape[:2]
+        if self._maps_for != (h, w):
+            self._geometry(h, w)
+        d, p = self.draw, self.params
+        img = frame.astype(np.float32)
+        if d.highlight > 0.0:
+            img = self._highlights(img, camera.last_depth(), data)
+        cam = data.cam(self.camera)
+        pose = (cam.xpos.copy(), cam.xmat.reshape(3, 3).copy())
+        if d.exposure_fraction > 0.0:
+            tip = self._breathing.to_rest(pose[0][None])[0] if self._breathing is not None else pose[0]
+            loc = self.anatomy.centerline.locate(tip)
+            flow = self._motion_flow(h, w, pose, float(self.anatomy.centerline.branches[loc.branch].radius[loc.index]))
+            if flow is not None:
+                img = self._blur(img, flow)
+        self._prev_pose = pose
+        if self._maps is not None:
+            img = cv2.remap(img, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if self._vignette is not None:
+            img *= self._vignette
+        gain = 1.0
+        if d.exposure_target is not None:
+            luma = img @ np.array([0.299, 0.587, 0.114], np.float32)
+            mean = float((luma * self._mask[..., 0]).sum() / self._mask.sum()) if self._mask is not None else float(luma.mean())
+            want = float(np.clip(d.exposure_target / max(mean, 1.0), *p.exposure_gain))
+            self._gain = want if self._gain is None else self._gain + p.exposure_rate * (want - self._gain)
+            gain = self._gain
+            img *= gain
+        if d.shot > 0.0 or d.read > 0.0:
+            sigma = np.sqrt(gain * d.shot * np.maximum(img, 0.0) + (gain * d.read) ** 2)
+            # OpenCV's normal generator, seeded from the episode's: a third of numpy's cost per frame. The
+            # seed is set right before the draw, so other users of OpenCV's generator cannot shift it.
+            cv2.setRNGSeed(int(self._rng.integers(2**31)))
+            img += sigma * cv2.randn(np.empty((h, w * 3), np.float32), 0.0, 1.0).reshape(h, w, 3)
+        if self._mask is not None:
+            img *= self._mask
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    def _pose_bubbles(self, data: mujoco.MjData) -> None:
+        """Pose the bubbles for a render: moved with the breathing wall, hidden when far or behind the camera.
+
+        Far bubbles would cost triangles, not pixels. Bubbles have no physics, so their drawn positions are
+        written straight into ``data.geom_xpos`` (the next physics step recomputes them from the model).
+        """
+        ids = self._bubbles_active
+        if not len(ids):
+            return
+        if self._breathing is not None:
+            data.geom_xpos[ids] = self._breathing.to_world(self.model.geom_pos[ids])
+        cam = data.cam(self.camera)
+        rel = data.geom_xpos[ids] - cam.xpos
+        ahead = rel @ -cam.xmat.reshape(3, 3)[:, 2]
+        near = (np.linalg.norm(rel, axis=1) < BUBBLE_CULL) & (ahead > -0.001)
+        self.model.geom_group[ids] = np.where(near, SHOWN_GROUP, HIDDEN_GROUP)
+
+    def warp(self, image: np.ndarray, fill: float) -> np.ndarray:
+        """A label image (segmentation, depth) through the frames' geometry: distortion, and ``fill`` outside the mask."""
+        if not self.factors & {"distortion", "mask"}:
+            return image
+        h, w = image.shape[:2]
+        if self._maps_for != (h, w):
+            self._geometry(h, w)
+        out = image
+        if self._maps is not None:
+            out = cv2.remap(image, *self._maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        if self._mask is not None:
+            out = np.where(self._mask[..., 0] >= 0.5, out, np.asarray(fill, dtype=image.dtype))
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        """The config and this episode's draws (for ``meta.json``)."""
+        out = self.config.to_json()
+        if self.active:
+            out["episode"] = asdict(self.draw)
+        return out
+
+
+def _wrapped_blob(rng: np.random.Generator, size: int, radius: float, depth: float) -> np.ndarray:
+    """A soft elongated blob (peak ``depth``) at a random place of a tileable ``size`` square texture."""
+    centre = rng.uniform(0, size, 2)
+    angle = rng.uniform(0, np.pi)
+    aspect = rng.uniform(1.0, 2.5)
+    ax = np.arange(size, dtype=np.float32)
+    dx = (ax[None, :] - centre[0] + size / 2) % size - size / 2
+    dy = (ax[:, None] - centre[1] + size / 2) % size - size / 2
+    c, s = math.cos(angle), math.sin(angle)
+    q = ((dx * c + dy * s) / (radius * aspect)) ** 2 + ((-dx * s + dy * c) / radius) ** 2
+    return (depth * np.exp(-0.5 * q)).astype(np.float32)
