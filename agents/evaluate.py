@@ -28,6 +28,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from agents.policies import PPOPolicy, make_policy
+from envs.appearance import APPEARANCE_HELP, appearance_arg
+from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
 from envs.run import PER_STEP_KEYS, add_policy_arguments, episode_observation, run_episode
 
@@ -43,6 +45,8 @@ class Settings:
     localize: bool
     max_steps: int
     seed: int
+    breathing: float = 0.0  # mm, envs/breathing.py
+    appearance: str = "none"  # level (or level:factors), envs/appearance.py
 
 
 @dataclass(frozen=True)
@@ -67,7 +71,8 @@ class EpisodeRunner:
         if self._env is None or self._anatomy != episode.anatomy:
             self.close()
             self._env = BronchoscopyEnv(episode.target, anatomy=episode.anatomy,
-                                        observation=episode_observation(s.policy, s.localize))
+                                        observation=episode_observation(s.policy, s.localize),
+                                        breathing=s.breathing, appearance=s.appearance)
             self._anatomy = episode.anatomy
         self._env.set_target(episode.target)
         policy = make_policy(s.policy, self._env, seed=s.seed, ppo_path=Path(s.ppo) if s.ppo else None)
@@ -180,6 +185,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--targets", default="all", help="comma-separated targets, or 'all' (the 14 non-root nodes, default)")
     p.add_argument("--max-steps", type=int, default=1800, help="step limit per episode (30 steps = 1 s), default 1800")
     p.add_argument("--seed", type=int, default=0, help="episode seed, the same for every episode, default 0")
+    p.add_argument("--breathing", type=breathing_arg, default=0.0, metavar="MM",
+                   help="breathing amplitude in mm at the deepest airway (envs/breathing.py), default 0 = still")
+    p.add_argument("--appearance", default="none", metavar="LEVEL", help=APPEARANCE_HELP)
     p.add_argument("--workers", type=int, default=2, help="parallel worker processes, one environment each, default 2")
     p.add_argument("--json", type=Path, default=None, help="JSON results (default runs/evaluate_<policy>.json)")
     p.add_argument("--resume", action="store_true", help="keep the episodes already in --json (same settings) and run the rest")
@@ -219,7 +227,12 @@ def main(argv: list[str] | None = None) -> int:
         except FileNotFoundError as exc:
             return fail(str(exc))
 
-    settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed)
+    try:
+        appearance_arg(args.appearance)
+    except argparse.ArgumentTypeError as exc:
+        return fail(f"--appearance: {exc}")
+    settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed,
+                        float(args.breathing), args.appearance)
     json_path = args.json or Path("runs") / f"evaluate_{args.policy}.json"
     wanted = [Episode(a, t) for a in anatomies for t in targets]
     rows: list[dict[str, Any]] = []

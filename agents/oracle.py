@@ -68,7 +68,9 @@ class OraclePolicy:
         cam = env.data.cam(env.layout.camera)
         tip = cam.xpos.copy()
         rot = cam.xmat.reshape(3, 3)
-        v = rot.T @ (self._aim_point(tip) - tip)
+        # the centerline is in the airway's rest frame; with breathing the airway moves under it
+        aim = env.breathing.to_world(self._aim_point(env.breathing.to_rest(tip)))
+        v = rot.T @ (aim - tip)
         forward = -v[2]
         angles = np.arctan2(v[:2], max(forward, 1e-6)) if forward > 0 else np.sign(v[:2]) * np.pi / 2
         err = float(np.linalg.norm(angles))

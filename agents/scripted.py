@@ -20,17 +20,26 @@ It plans the tree path from the estimated node to the target and picks what to s
    left-to-right order says on which side of the visible ones it lies; bend that way and creep on
    until it appears (a lobar orifice on the side wall, such as the right upper lobe's, comes into view
    only from near it and turned towards it);
-7. stuck: the estimate has not changed for ``stuck_frames`` frames below the trachea (a blind end, such as a segmental
-   branch the tree model does not name, or the tip caught at a carina): retract for ``retreat_frames``,
-   straightening, and try again;
+7. stuck: the estimate has not changed for ``stuck_frames`` frames below the trachea (a blind end,
+   such as a segmental branch the tree model does not name, or the tip caught at a carina): retract
+   for ``retreat_frames``, straightening, and try again;
 8. nothing in view (tip against the wall, or a frame the detector cannot read): back off slowly,
    straightening.
 
 Steering is a PI law on the lumen's offset from the image centre (tendon force sets curvature, so
-holding a bend needs the integral), as a bronchoscopist keeps the lumen centred; insertion speed falls
-with that offset so the tip turns before it advances. Speeds are fractions of the insertion actuator's
-15 mm/s: the localizer's flow needs the image to expand by more than its dead band to read "forward",
-and it moves the estimate only while moving forward, so the slow speeds stay above about 3 mm/s.
+holding a bend needs the integral), as a bronchoscopist keeps the lumen centred. The gains are low
+because the bending section is stiff in the image: a 0.1 command turns the camera by about 19 degrees
+within 5 frames (a lumen at the frame's edge is 42 degrees off axis), and higher gains made the view
+swing past the lumen and lose it. Insertion speed falls with the offset, so that the tip turns before
+it advances, but not below ``min_advance``: the localizer moves its estimate only while the flow reads
+forward, and a tip that stops at every turn reads "still" or, bending, "backward". Speeds are
+fractions of the insertion actuator's 15 mm/s. Retraction is slow (6 mm/s) because the localizer
+needs a few frames of a rising lumen count to move its estimate back up, and a fast retraction passes
+the parent's branching point before it does.
+
+The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
+anatomies, so the scripted policy's numbers are not held-out in the strict sense; it has no learned
+parameters, and the PPO training anatomies 21-26 were never used for it).
 """
 
 from __future__ import annotations
@@ -60,7 +69,7 @@ class ScriptedGains:
     creep_speed: float = 0.15  # while looking for an out-of-view lumen
     straighten: float = 0.97  # bend kept per frame while backing off blind
     stuck_frames: int = 300  # 10 s at one estimated node counts as stuck
-    retreat_frames: int = 40  # then retract about 16 mm
+    retreat_frames: int = 40  # then retract about 8 mm
     near_width: float = 0.35  # lumen width (fraction of the frame) from which it is steered at alone
     side_offset: float = 0.25  # how far beside the visible lumens (fraction of the frame) it is looked for
 

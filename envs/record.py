@@ -8,7 +8,7 @@ written with its ground truth. Format of one sequence folder ``DIR``:
 - ``lumens.json``: ``{"frames": [{"frame": i, "lumens": [{"branch", "node", "box": [x0, y0, x1, y1], "area"}]}]}``,
   every orifice the camera sees at that frame (see :mod:`envs.groundtruth`), boxes in pixels, ``area`` as
   a fraction of the frame;
-- ``meta.json``: how it was made (anatomy, target, profile name and its full content, detour, appearance,
+- ``meta.json``: how it was made (anatomy, target, profile name and its full content, detour, appearance, breathing,
   seed, frame rate, image size, camera field of view, software versions).
 
 Motion profiles are data (:mod:`envs.motion`, files in ``assets/profiles``): ``--profile`` takes a built-in

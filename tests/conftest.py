@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import envs  # noqa: F401  (selects MUJOCO_GL before anything imports mujoco)
+import numpy as np
 import pytest
 
 from localization.tree import AirwayTree
@@ -13,3 +16,36 @@ RANDOM_ANATOMIES = (1, 2, 3)
 @pytest.fixture(scope="session")
 def tree() -> AirwayTree:
     return AirwayTree.load()
+
+
+def _random_walk(env, steps: int, seed: int, on_step: Callable[[dict], None] | None = None) -> float:
+    """Random actions, each held 5-40 frames so that the scope goes deep, on ``env`` (reset with ``seed``).
+
+    Asserts on every step that the state is finite and the tip inside the lumen, and at the end that
+    MuJoCo raised no warning; ``on_step(info)`` sees every step. Returns the deepest insertion (m).
+    """
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    hold, deepest, action = 0, 0.0, np.zeros(4, np.float32)
+    for step in range(steps):
+        if hold <= 0:
+            action = rng.uniform(-1, 1, 4).astype(np.float32)
+            action[0] = rng.uniform(-0.3, 1.0)
+            hold = int(rng.integers(5, 40))
+        hold -= 1
+        obs, _, terminated, _, info = env.step(action)
+        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(env.data.qvel)), f"non-finite state at step {step}"
+        assert info["in_lumen"], f"tip left the lumen at step {step}: {info['tip_pos']}"
+        deepest = max(deepest, env.data.joint("insert").qpos[0])
+        if on_step is not None:
+            on_step(info)
+        if terminated:
+            env.reset()
+    assert sum(w.number for w in env.data.warning) == 0
+    return deepest
+
+
+@pytest.fixture
+def random_walk() -> Callable[..., float]:
+    """:func:`_random_walk`, for the stability tests of the environment with and without breathing."""
+    return _random_walk

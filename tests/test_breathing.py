@@ -198,44 +198,32 @@ def test_views_follow_the_moving_airway(anatomy, field, probe, node: str) -> Non
 # ---------------------------------------------------------------- the environment
 
 
-def _random_walk(env: BronchoscopyEnv, steps: int, seed: int) -> dict:
-    """Random actions held 5-40 frames (as tests/test_env.py): checks finite state and the tip in the lumen."""
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    hold, action = 0, np.zeros(4, np.float32)
-    slab_contacts, deepest, phases = 0, 0.0, []
+def _breathing_walk(env: BronchoscopyEnv, steps: int, seed: int, random_walk) -> dict:
+    """The random walk of tests/conftest.py, counting steps with contact on the moving walls and the phases."""
     mocap_body = env.model.body_mocapid >= 0
-    for step in range(steps):
-        if hold <= 0:
-            action = rng.uniform(-1, 1, 4).astype(np.float32)
-            action[0] = rng.uniform(-0.3, 1.0)
-            hold = int(rng.integers(5, 40))
-        hold -= 1
-        obs, _, terminated, _, info = env.step(action)
-        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(env.data.qvel)), f"non-finite state at step {step}"
-        assert info["in_lumen"], f"tip left the lumen at step {step}: {info['tip_pos']}"
+    seen = {"slab_contacts": 0, "phases": []}
+
+    def on_step(info: dict) -> None:
         c = env.data.contact
-        slab_contacts += int(np.any(mocap_body[env.model.geom_bodyid[c.geom1]] | mocap_body[env.model.geom_bodyid[c.geom2]]))
-        deepest = max(deepest, env.data.joint("insert").qpos[0])
-        phases.append(info["breathing_phase"])
-        if terminated:
-            env.reset()
-    assert sum(w.number for w in env.data.warning) == 0
-    return {"slab_contacts": slab_contacts, "deepest": deepest, "phases": np.array(phases)}
+        seen["slab_contacts"] += int(np.any(mocap_body[env.model.geom_bodyid[c.geom1]] | mocap_body[env.model.geom_bodyid[c.geom2]]))
+        seen["phases"].append(info["breathing_phase"])
+
+    deepest = random_walk(env, steps, seed, on_step)
+    return {"slab_contacts": seen["slab_contacts"], "deepest": deepest, "phases": np.array(seen["phases"])}
 
 
-def test_scope_stays_stable_and_inside_a_breathing_airway_short() -> None:
+def test_scope_stays_stable_and_inside_a_breathing_airway_short(random_walk) -> None:
     env = BronchoscopyEnv("RB9+10", anatomy=1, observation="state", breathing=20.0)
-    out = _random_walk(env, 400, seed=1)
+    out = _breathing_walk(env, 400, 1, random_walk)
     assert out["slab_contacts"] > 0  # the moving walls do push on the scope
     assert np.ptp(out["phases"]) > 0.5  # 13 s of breathing went by
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("anatomy", (1, 2, 3))
-def test_scope_stays_stable_and_inside_a_breathing_airway(anatomy: int) -> None:
+def test_scope_stays_stable_and_inside_a_breathing_airway(anatomy: int, random_walk) -> None:
     env = BronchoscopyEnv("RB9+10", anatomy=anatomy, observation="state", breathing=20.0)
-    out = _random_walk(env, 2000, seed=anatomy)
+    out = _breathing_walk(env, 2000, anatomy, random_walk)
     assert out["slab_contacts"] > 0
     assert out["deepest"] > 0.08
 

@@ -81,26 +81,11 @@ def test_same_seed_same_frames_and_states() -> None:
 
 
 @pytest.mark.parametrize("anatomy", RANDOM_ANATOMIES)
-def test_random_actions_stay_stable_and_inside(anatomy: int) -> None:
+def test_random_actions_stay_stable_and_inside(anatomy: int, random_walk) -> None:
     """2,000 steps of random actions (each held 5-40 frames so the scope goes deep): no NaN, no MuJoCo
     warning, the tip always inside the lumen."""
     env = BronchoscopyEnv("RB9+10", anatomy=anatomy, observation="state")
-    env.reset(seed=anatomy)
-    rng = np.random.default_rng(anatomy)
-    hold, deepest, action = 0, 0.0, np.zeros(4, np.float32)
-    for step in range(2000):
-        if hold <= 0:
-            action = rng.uniform(-1, 1, 4).astype(np.float32)
-            action[0] = rng.uniform(-0.3, 1.0)
-            hold = int(rng.integers(5, 40))
-        hold -= 1
-        obs, _, terminated, _, info = env.step(action)
-        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(env.data.qvel)), f"non-finite state at step {step}"
-        assert info["in_lumen"], f"tip left the lumen at step {step}: {info['tip_pos']}"
-        deepest = max(deepest, env.data.joint("insert").qpos[0])
-        if terminated:
-            env.reset()
-    assert sum(w.number for w in env.data.warning) == 0
+    deepest = random_walk(env, 2000, seed=anatomy)
     assert deepest > 0.08  # the walk really explored the airway, not just the trachea's top
 
 

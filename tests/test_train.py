@@ -1,4 +1,5 @@
-"""A tiny PPO run on the topological observation trains, saves, resumes and loads."""
+"""A tiny PPO run on the topological observation (warm-started from one scripted episode) trains, saves,
+resumes and loads, and the saved policy drives the environment through ``--policy ppo``'s loader."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ def test_tiny_ppo_run_trains_saves_and_resumes(tmp_path) -> None:
     out = tmp_path / "ppo.zip"
     args = ["--envs", "1", "--anatomies", "21", "--targets", "RMB,LMB", "--image-size", "64", "--out", str(out),
             "--logdir", str(tmp_path / "tb"), "--checkpoint-every", "256"]
-    assert main(["--timesteps", "256", *args]) == 0
-    assert out.exists() and latest_checkpoint(tmp_path / "ppo_checkpoints") is not None
+    assert main(["--timesteps", "256", "--demos", "1", *args]) == 0
+    assert out.exists() and (tmp_path / "ppo_checkpoints" / "ppo_bc_0_steps.zip").exists()
     first = latest_checkpoint(tmp_path / "ppo_checkpoints")
     assert main(["--timesteps", "512", "--resume", *args]) == 0
     resumed = latest_checkpoint(tmp_path / "ppo_checkpoints")
@@ -23,8 +24,20 @@ def test_tiny_ppo_run_trains_saves_and_resumes(tmp_path) -> None:
     assert model.num_timesteps >= 512
     assert list(tmp_path.glob("tb/*")), "no TensorBoard log written"
     obs_keys = set(model.observation_space.spaces)
-    assert {"probabilities", "lumens", "node", "target"} <= obs_keys
+    assert {"probabilities", "lumens", "node", "target", "previous_action"} <= obs_keys
     assert np.isfinite(next(iter(model.policy.parameters())).detach().numpy()).all()
+
+    from agents.policies import PPOPolicy
+    from envs.bronchoscopy_env import BronchoscopyEnv
+
+    env = BronchoscopyEnv("RMB", anatomy=21, image_size=64)
+    policy = PPOPolicy(out)
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        action = policy.act(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
+    env.close()
 
 
 def test_bad_target_exits_2(capsys) -> None:
