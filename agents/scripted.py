@@ -33,7 +33,7 @@ within 5 frames (a lumen at the frame's edge is 42 degrees off axis), and higher
 swing past the lumen and lose it. Insertion speed falls with the offset, so that the tip turns before
 it advances, but not below ``min_advance``: the localizer moves its estimate only while the flow reads
 forward, and a tip that stops at every turn reads "still" or, bending, "backward". Speeds are
-fractions of the insertion actuator's 15 mm/s. Retraction is slow (6 mm/s) because the localizer
+fractions of the insertion actuator's 15 mm/s. Retraction is slowish (9 mm/s) because the localizer
 needs a few frames of a rising lumen count to move its estimate back up, and a fast retraction passes
 the parent's branching point before it does.
 
@@ -61,7 +61,7 @@ class ScriptedGains:
     ki: float = 0.015
     speed: float = 0.7  # advancing on a labelled lumen of the path
     search_speed: float = 0.3  # advancing on unlabelled lumens or towards a lost one
-    retract_speed: float = 0.4
+    retract_speed: float = 0.6
     backoff_speed: float = 0.3  # nothing in view
     align_power: float = 2.0  # speed scales with (1 - offset) ** align_power
     min_advance: float = 0.4  # ... but not below this fraction: steady forward motion keeps the flow reading "forward"
@@ -69,7 +69,7 @@ class ScriptedGains:
     creep_speed: float = 0.15  # while looking for an out-of-view lumen
     straighten: float = 0.97  # bend kept per frame while backing off blind
     stuck_frames: int = 300  # 10 s at one estimated node counts as stuck
-    retreat_frames: int = 40  # then retract about 8 mm
+    retreat_frames: int = 40  # then retract about 12 mm
     near_width: float = 0.35  # lumen width (fraction of the frame) from which it is steered at alone
     side_offset: float = 0.25  # how far beside the visible lumens (fraction of the frame) it is looked for
 
