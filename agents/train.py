@@ -90,23 +90,29 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
     return thunk
 
 
-def _demonstration(job: tuple[int | str, str, int, str, int]) -> tuple[list[dict], np.ndarray, np.ndarray]:
-    """One scripted episode: its observations (with the previous action), actions and rewards."""
-    anatomy, target, seed, observation, image_size = job
+def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tuple[list[dict], np.ndarray, np.ndarray]:
+    """One episode labelled by the scripted policy: observations (with the previous action), the scripted
+    actions, and rewards. The scripted policy drives, or, given a policy file (DAgger), the learner does
+    while the scripted policy only says what it would have done."""
+    anatomy, target, seed, observation, image_size, driver_path = job
     import torch
 
     torch.set_num_threads(1)
+    from agents.policies import PPOPolicy
     from agents.scripted import ScriptedPolicy
 
     env = make_env(anatomy, [target], observation, image_size)()
-    policy = ScriptedPolicy(env.unwrapped.tree)
+    expert = ScriptedPolicy(env.unwrapped.tree)
+    driver = PPOPolicy(Path(driver_path)) if driver_path else None
     obs, _ = env.reset(seed=seed)
     observations, actions, rewards = [], [], []
     done = False
     while not done:
-        action = policy.act(obs)
+        action = expert.act(obs)
         observations.append(obs)
         actions.append(action)
+        if driver is not None:
+            action = driver.act({k: v for k, v in obs.items() if k != WithPreviousAction.KEY})
         obs, reward, terminated, truncated, _ = env.step(action)
         rewards.append(reward)
         done = terminated or truncated
@@ -115,16 +121,19 @@ def _demonstration(job: tuple[int | str, str, int, str, int]) -> tuple[list[dict
 
 
 def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: list[str], *, observation: str, image_size: int,
-                           workers: int, seed: int, progress: Callable[[int], None] | None = None) -> list[tuple[list[dict], np.ndarray, np.ndarray]]:
-    """``episodes`` scripted episodes over the training anatomies and targets, in ``workers`` processes."""
+                           workers: int, seed: int, progress: Callable[[int], None] | None = None,
+                           driver: Path | None = None) -> list[tuple[list[dict], np.ndarray, np.ndarray]]:
+    """``episodes`` episodes labelled by the scripted policy over the training anatomies and targets, in
+    ``workers`` processes, in a fixed order (so that training is reproducible); ``driver`` as in
+    :func:`_demonstration`."""
     from multiprocessing import get_context
 
     rng = np.random.default_rng(seed)
-    jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size)
-            for i in range(episodes)]
+    jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size,
+             str(driver) if driver else None) for i in range(episodes)]
     out = []
     with get_context("spawn").Pool(max(1, workers)) as pool:
-        for k, demo in enumerate(pool.imap_unordered(_demonstration, jobs)):
+        for k, demo in enumerate(pool.imap(_demonstration, jobs)):
             out.append(demo)
             if progress:
                 progress(k + 1)
@@ -184,7 +193,7 @@ def latest_checkpoint(folder: Path) -> Path | None:
 
 def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: list[str], n_envs: int = 2, observation: str = "topological",
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
-          progress: Callable[[int], None] | None = None, demos: int = 0, log_std: float = -1.6,
+          progress: Callable[[int], None] | None = None, demos: int = 0, dagger: int = 0, log_std: float = -1.6,
           learning_rate: float = 1e-4, report: Callable[[str], None] = print) -> Path:
     """Train (or resume) PPO, warm-started from ``demos`` scripted episodes, and save the policy to
     ``out`` atomically; returns ``out``."""
@@ -194,16 +203,17 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
 
     ckpt_dir = out.parent / f"{out.stem}_checkpoints"
     previous = latest_checkpoint(ckpt_dir) if resume else None
-    demonstrations = []
-    if demos > 0 and previous is None:
-        from tqdm import tqdm
+    from tqdm import tqdm
 
-        with tqdm(total=demos, unit="demo", file=sys.stderr, dynamic_ncols=True, desc="scripted demonstrations") as bar:
-            demonstrations = collect_demonstrations(demos, anatomies, targets, observation=observation, image_size=image_size,
-                                                    workers=n_envs, seed=seed, progress=lambda k: bar.update(k - bar.n))
-        steps = sum(len(d[1]) for d in demonstrations)
-        reached = sum(bool(d[2][-1] >= 10.0) for d in demonstrations)
-        report(f"{len(demonstrations)} demonstrations, {steps} steps, {reached} reached their target")
+    def collect(what: str, round_seed: int, driver: Path | None = None) -> list:
+        with tqdm(total=demos, unit="episode", file=sys.stderr, dynamic_ncols=True, desc=what) as bar:
+            got = collect_demonstrations(demos, anatomies, targets, observation=observation, image_size=image_size,
+                                         workers=n_envs, seed=round_seed, progress=lambda k: bar.update(k - bar.n), driver=driver)
+        reached = sum(bool(d[2][-1] >= 10.0) for d in got)
+        report(f"{what}: {len(got)} episodes, {sum(len(d[1]) for d in got)} steps, {reached} reached their target")
+        return got
+
+    demonstrations = collect("scripted demonstrations", seed) if demos > 0 and previous is None else []
     factories = [make_env(anatomies[i % len(anatomies)], targets, observation, image_size) for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
     vec.seed(seed)
@@ -219,6 +229,12 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
             error = behaviour_clone(model, demonstrations, seed=seed)
             report(f"behaviour cloning: mean squared action error {error:.4f}")
             model.save(ckpt_dir / "ppo_bc_0_steps.zip")
+            for r in range(1, dagger + 1):
+                # DAgger: the clone drives, the scripted policy labels the states the clone itself reaches
+                demonstrations += collect(f"DAgger round {r}", seed + r, driver=ckpt_dir / f"ppo_bc_{r - 1}_steps.zip")
+                error = behaviour_clone(model, demonstrations, seed=seed + r)
+                report(f"DAgger round {r}: mean squared action error {error:.4f} on {sum(len(d[1]) for d in demonstrations)} steps")
+                model.save(ckpt_dir / f"ppo_bc_{r}_steps.zip")
 
     class Progress(BaseCallback):
         def _on_step(self) -> bool:
@@ -250,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=20_000, help="steps between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint beside --out")
     p.add_argument("--demos", type=int, default=0, help="scripted episodes to clone before PPO (warm start), default 0")
+    p.add_argument("--dagger", type=int, default=0,
+                   help="DAgger rounds after cloning: --demos more episodes each, driven by the clone, labelled by the scripted policy")
     p.add_argument("--log-std", type=float, default=-1.6, help="initial log standard deviation of the actions, default -1.6")
     p.add_argument("--learning-rate", type=float, default=1e-4, help="PPO learning rate, default 1e-4")
     p.add_argument("--seed", type=int, default=0)
@@ -280,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
 
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
-                seed=args.seed, progress=progress, demos=args.demos, log_std=args.log_std, learning_rate=args.learning_rate,
+                seed=args.seed, progress=progress, demos=args.demos, dagger=args.dagger, log_std=args.log_std, learning_rate=args.learning_rate,
                 report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")

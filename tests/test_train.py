@@ -14,8 +14,8 @@ def test_tiny_ppo_run_trains_saves_and_resumes(tmp_path) -> None:
     out = tmp_path / "ppo.zip"
     args = ["--envs", "1", "--anatomies", "21", "--targets", "RMB,LMB", "--image-size", "64", "--out", str(out),
             "--logdir", str(tmp_path / "tb"), "--checkpoint-every", "256"]
-    assert main(["--timesteps", "256", "--demos", "1", *args]) == 0
-    assert out.exists() and (tmp_path / "ppo_checkpoints" / "ppo_bc_0_steps.zip").exists()
+    assert main(["--timesteps", "256", "--demos", "1", "--dagger", "1", *args]) == 0
+    assert out.exists() and (tmp_path / "ppo_checkpoints" / "ppo_bc_1_steps.zip").exists()  # cloned, then one DAgger round
     first = latest_checkpoint(tmp_path / "ppo_checkpoints")
     assert main(["--timesteps", "512", "--resume", *args]) == 0
     resumed = latest_checkpoint(tmp_path / "ppo_checkpoints")
