@@ -111,7 +111,7 @@ class ScriptedPolicy:
         """
         if len(in_view) < 2:
             return box
-        union = np.array([in_view[:, 0].min(), in_view[:, 1].min(), in_view[:, 2].max(), in_view[:, 3].max()])
+        union = _union(in_view)
         f = min(1.0, float(box[2] - box[0]) / self.gains.near_width)
         return union + f * (box - union)
 
@@ -165,6 +165,9 @@ class ScriptedPolicy:
             y = 0.5 * (seen[:, 1].min() + seen[:, 3].max())
             self._steer(np.array([x, y, x, y]), 0.0)
             return self._command(g.creep_speed)
-        seen = boxes[present]
-        union = np.array([seen[:, 0].min(), seen[:, 1].min(), seen[:, 2].max(), seen[:, 3].max()])
-        return self._steer(union, g.speed if present.sum() == 1 else g.search_speed)
+        return self._steer(_union(boxes[present]), g.speed if present.sum() == 1 else g.search_speed)
+
+
+def _union(boxes: np.ndarray) -> np.ndarray:
+    """The box around ``boxes`` (rows x0, y0, x1, y1)."""
+    return np.array([boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()])
