@@ -141,7 +141,7 @@ class ScriptedPolicy:
         present = lumens[:, PRESENT] > 0.5
         active = present & (lumens[:, ACTIVE] > 0.5)
         boxes = lumens[:, X0:Y1 + 1]
-        labels = [tree.nodes[int(k) - 1] if k > 0 else None for k in np.asarray(obs["labels"])]
+        labels = [tree.branches[int(k) - 1] if k > 0 else None for k in np.asarray(obs["labels"])]
         # 1: on the path; 2: inside the next node; 3: elsewhere; 0: unlabelled, or a label of the branch
         # the scope is in (given before the localizer moved its estimate), which says nothing new
         rank = np.array([0 if lab is None or tree.is_ancestor(lab, want) and lab not in path[1:]

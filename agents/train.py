@@ -12,6 +12,10 @@ this machine's two cores). With ``--demos N`` the policy is first fitted to N ep
 policy (:mod:`agents.scripted`, which reads the same observation) by behaviour cloning, a regression
 of the Gaussian policy's mean onto the scripted actions, and PPO then fine-tunes it from a narrow
 action distribution (``--log-std``) so that its exploration stays near the demonstrated behaviour.
+``--timesteps 0`` stops after the cloning. The shipped ``agents/weights/ppo.zip`` is that clone
+(``--demos 84 --timesteps 0``): 72.9 % of targets on anatomies 101-105, where the same clone after
+10 000 PPO steps reached 14.3 % (``python -m agents.evaluate --policy ppo --anatomies 101-105``): the
+first PPO updates, with a value function that has not been fitted yet, undo the cloned behaviour.
 
 **Previous action.** The scripted policy steers with an integral (tendon force sets curvature), so
 its action depends on its past; the observation holds only the localizer's estimate. The PPO policy

@@ -101,7 +101,7 @@ class TopologicalObservation:
     | node           | Discrete(15)           | estimated node                                               |
     | target         | Discrete(15)           | the navigation target                                        |
     | lumens         | Box(0, 1, (6, 7))      | tracked lumens left to right, per slot: present, box x0 y0 x1 y1 (fraction of the frame), label lies on the tree path from the estimate to the target, active |
-    | labels         | MultiDiscrete(6 x 16)  | per lumen slot: the branch label the localizer gave it, as 1 + its index in tree order; 0 for none |
+    | labels         | MultiDiscrete(6 x 35)  | per lumen slot: the branch label the localizer gave it, as 1 + its index in ``tree.branches`` (the 15 model nodes first, in tree order, then the segmental orifices); 0 for none |
     | direction      | Discrete(3)            | estimated motion: 0 still, 1 forward, 2 backward             |
     | switch_pending | Box(0, 1, (1,))        | 1 while a location change awaits verification (module D)    |
 
@@ -122,7 +122,7 @@ class TopologicalObservation:
                 "node": spaces.Discrete(n),
                 "target": spaces.Discrete(n),
                 "lumens": spaces.Box(0.0, 1.0, shape=(self.SLOTS, 7), dtype=np.float32),
-                "labels": spaces.MultiDiscrete(np.full(self.SLOTS, n + 1)),
+                "labels": spaces.MultiDiscrete(np.full(self.SLOTS, len(ctx.tree.branches) + 1)),
                 "direction": spaces.Discrete(len(self.DIRECTIONS)),
                 "switch_pending": spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32),
             }
@@ -150,7 +150,7 @@ class TopologicalObservation:
         for k, t in enumerate(sorted(est.tracks, key=lambda t: t.box.center[0])[: self.SLOTS]):
             on_path = t.label in ahead
             lumens[k] = [1.0, *np.clip(np.asarray(t.box, dtype=np.float32) / scale, 0.0, 1.0), float(on_path), float(t.active)]
-            labels[k] = 0 if t.label is None else 1 + tree.index(t.label)
+            labels[k] = 0 if t.label is None else 1 + tree.branches.index(t.label)
         return {
             "probabilities": np.asarray(est.probabilities, dtype=np.float32),
             "node": tree.index(est.node),

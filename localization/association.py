@@ -8,153 +8,264 @@ more (children and grandchildren). Only confirmed tracks reach this module (see
 :mod:`localization.tracking`): a dark blob of a frame or two is never labelled. Choices made where the
 paper is vague, and why:
 
-* **Where grandchildren go in the left-to-right order.** A *layout* is the children of S_{t-1}, left
-  to right, where some children are replaced *in place* by their own children (left to right): from
-  TRA, [LMB, RMB], [TriLUL, LLB6, RMB], [LMB, BI, TriRUL] or [TriLUL, LLB6, BI, TriRUL]. A child and its
-  own children are never in one layout: a branch seen as one lumen hides its children, and a branch
-  whose children are resolved is no longer one lumen. A child with a single model child is not
-  expanded (it would not change the count). With more tracks than children, the layouts holding the
-  most tracks (up to their number) are considered.
-* **Which layout.** Among those, the layout keeping the most existing labels wins (persistence); then
-  the smallest; then the one whose order agrees best with the boxes' left-to-right order; then the one
-  expanding the children with the shortest nominal length in the tree file, because a nearer
-  branching point shows its orifices first (from TRA the short RMB resolves into BI and TriRUL before
-  the long LMB does).
-* **A count that drops does not clear labels** (hysteresis; added for the simulator's sequences). The
-  count calls for a layout size (above); every layout *at least* that large is a candidate, so a
-  lumen that is missed for a few frames, or leaves the view, does not shrink the layout and take the
-  labels of the lumens that remain: from TRA with LMB, BI and TriRUL labelled, losing LMB leaves BI
-  and TriRUL, not a relabelling as LMB and RMB (which put RMB's label on the lumen of BI and, once
-  TriRUL left too, LMB's on nothing). Among candidates the most kept labels win, then the smallest.
+* **Every orifice is a label, not only the model's.** A branching point shows all the bronchi that
+  leave it, and the 15-node model names only some of them: TriLUL opens into LB1+2, LB3 and LB4+5, BI
+  into RLL7, RB4+5 and RB6, RLL7 into TriRLL and RB7. Labelling three lumens with two model names puts
+  a model name on a segmental orifice (measured on the recorded sequences: LB3 labelled LB1+2, RB7
+  labelled TriRLL, and the scripted policy then steers into the wrong bronchus). So the labels are
+  the *orifices* of the tree file (:func:`orifices`): the model children and the segmental branches
+  opening at the same point, but those that leave at a steep angle (RB6, LB6: they open on the side
+  wall and are not in view looking down the parent). A lumen labelled with a segmental
+  branch is never entered in the model sense (module C reads it as "still at the branching point";
+  a tip inside a segmental bronchus is labelled with the node it opens from, as the ground truth is).
+* **Layouts.** A *layout* is the orifices of S_{t-1}, where some model children are replaced by their
+  own orifices: from TRA, [LMB, RMB], [TriLUL, LLB6, RMB], [LMB, BI, TriRUL] or [TriLUL, LLB6, BI,
+  TriRUL]; from BI, [RLL7, RB6, RB4+5], [RB7, TriRLL, RB6, RB4+5], ... A child and its own orifices
+  are never in one layout: a branch seen as one lumen hides its orifices, and a branch whose orifices
+  are resolved is no longer one lumen.
+* **Left to right, generalised to where the tree file puts each orifice.** The paper's left-to-right
+  order is the horizontal coordinate of each orifice's direction; the tree file gives the whole
+  direction (``azimuth_deg``), and at several branching points the orifices are one above the other
+  (from LMB, TriLUL opens up-left and LLB6 down-left: their horizontal order flips with 15 degrees of
+  patient variation, and on the recorded sequences that was the commonest mislabelling). Each label
+  has a nominal image position: the orifice's direction, plus half its own direction for an orifice
+  of an expanded child (it lies around its parent's, nearer the centre of the view). Labels are
+  given so that the tracked boxes' centres match those positions up to a shift and a scale: the fit
+  of an assignment is the correlation of the centred positions (1 for the same configuration, -1 for
+  the mirrored one); with the orifices of a layout on one horizontal line this is exactly the paper's
+  left-to-right order.
+* **Which layout.** The one keeping the most existing labels (persistence); then the one labelling
+  the most active tracks (Fig. 4: more tracked lumens than children call for grandchildren); then
+  the smallest; then the best fit; then the one expanding the children with the shortest nominal
+  length in the tree file, because a nearer branching point shows its orifices first (from TRA the
+  short RMB resolves into BI and TriRUL before the long LMB does). Persistence comes first so that a
+  count that changes does not move labels: a lumen missed for a few frames, or leaving the view, does
+  not shrink the layout and take the labels of the lumens that remain (from TRA with LMB, BI and
+  TriRUL labelled, losing LMB leaves BI and TriRUL, not a relabelling as LMB and RMB), and a spurious
+  extra blob does not expand a child whose lumen is labelled (at BI, a dark patch beside the labelled
+  RLL7 and RB4+5 would otherwise relabel RLL7's lumen as RB7 to make room for three labels).
 * **Kept and new labels.** A track keeps its label while the label is in the chosen layout; other
   labels are cleared (after a location switch the labels of the old location no longer apply). The
-  unlabelled active tracks, left to right, take the free labels in layout order, choosing which labels
-  (or which tracks, if there are more tracks than labels) by the fewest left-right inversions against
-  the kept tracks. A new label that would still invert the left-right order of a kept one is not
-  given: the track stays unlabelled (on the simulator's frames such a track was a lumen of the
-  branch being entered, where the inverted free label was the sibling's that had just left the view,
-  which undid the entry). Extra tracks stay unlabelled.
+  unlabelled active tracks take free labels: as many as can be given (every track, or every free
+  label if tracks are more), by the best fit, among the assignments in which no pair of labelled
+  tracks involving a new one is inverted (the vector between the two boxes points against the
+  vector between their labels' positions). A track that can only take an inverted label stays
+  unlabelled (on the simulator's frames such a track was a lumen of the branch being entered, where
+  the inverted free label was the sibling's that had just left the view, which undid the entry).
+  When two or more labelled tracks are kept, they also fix the scale and roll of the view (the
+  least-squares similarity between their labels' positions and their boxes): new labels after a roll
+  go where the kept ones say "up" now is, and a new label goes only to a track near where the kept
+  ones put it (``MAX_NEW_LABEL_OFFSET``). Without that, the label of a sibling that had left the view
+  went to the next lumen to appear, anywhere (from LMB, LLB6's label on a second blob of LB1+2, which
+  blocked the entry into TriLUL).
 * **Only what is in view counts.** The number of tracked lumens that selects the layout is the number
   of *active* tracks ("tracked lumens in the current frame", Fig. 4), and only active tracks get new
   labels. A lost track keeps a label that is still valid (it may come back), but it neither forces a
-  larger layout nor takes a label: right after the scope enters LMB, the lost RMB track would otherwise
-  make two "tracked lumens" and have LMB's children assigned to the lone lumen ahead.
+  larger layout nor takes a label.
 * **A lone lumen is not labelled.** With a single active lumen the scope is in a branch looking down
-  it; that lumen is the current branch's far end, not yet any one child. Labelling it with the first
-  child (what the left-to-right rule would do) would carry a wrong label into the branching point when
-  the lumen splits and the old track continues as the right-hand child. New labels are given only
+  it; that lumen is the current branch's far end, not yet any one child. New labels are given only
   while two or more lumens are active; a label given then is kept by the lumen that remains, and that
   labelled lone lumen is what module C reads as "entered this child".
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from itertools import combinations
-
-import numpy as np
+import math
+from collections.abc import Iterable, Sequence
+from functools import lru_cache
+from itertools import combinations, permutations
 
 from localization.tree import AirwayTree
 from localization.types import Track
 
+# Segmental branches leaving their parent more steeply than this open on the side wall and show as a
+# lumen only when the tip turns to them: on the recorded sequences' ground truth, RB6 and LB6 (70 deg)
+# are never in view from BI and LMB, where TriRUL (60 deg) is seen from RMB. They take no label.
+MAX_SEGMENTAL_ANGLE_DEG = 65.0
 
-def all_layouts(tree: AirwayTree, node: str) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
-    """Every left-to-right label layout at ``node``: ``(layout, expanded_children)`` pairs."""
-    children = tree.children(node)
-    expandable = [c for c in children if len(tree.children(c)) >= 2]
+# Two labelled lumens must lie the way the tree file puts their labels, within this angle: the
+# recorded sequences' orifice pairs lie within 30 degrees of their nominal directions, and BT's accuracy
+# on them is the same from 45 to 75 degrees; at 60, from RMB, BI's own far end (above BI's lumen) took
+# the label RB1 (right of BI), which held the estimate at RMB while the scope went down BI.
+MAX_PAIR_ANGLE_DEG = 45.0
+MIN_PAIR_COS = math.cos(math.radians(MAX_PAIR_ANGLE_DEG))
+
+# With two or more kept labels, a new label goes only to a track within this distance (in label
+# units: an orifice's offset from the centre of the view is 1) of where the kept labels put it.
+MAX_NEW_LABEL_OFFSET = 0.75
+
+# How far an expanded child's own orifices sit from its orifice, relative to the child's distance
+# from the centre of the view: they open deeper, so they appear closer together.
+ORIFICE_OFFSET = 0.5
+
+Point = tuple[float, float]
+Layout = tuple[tuple[str, ...], tuple[str, ...]]
+
+
+def entered_child(tree: AirwayTree, node: str, labels: Iterable[str | None]) -> str | None:
+    """The one model child of ``node`` that all the given (non-None) labels lie in, else None.
+
+    None when there is no label, when the labels lie in different children (the scope has not
+    committed to one of them), when a label is a segmental orifice of ``node`` (the scope is still at
+    its branching point) or when a label is not below ``node`` at all.
+    """
+    found = set()
+    for label in labels:
+        if label is None:
+            continue
+        child = tree.child_toward(node, label)
+        if child is None or not tree.branch(child).in_model:
+            return None
+        found.add(child)
+    return found.pop() if len(found) == 1 else None
+
+
+def orifices(tree: AirwayTree, node: str) -> tuple[str, ...]:
+    """The branches that open at ``node``'s branching point and show as lumens looking down ``node``:
+    its model children and its segmental branches but the side openings (see MAX_SEGMENTAL_ANGLE_DEG)."""
+    return tuple(
+        c for c in tree.all_children(node)
+        if tree.branch(c).in_model or tree.branch(c).angle_deg.nominal <= MAX_SEGMENTAL_ANGLE_DEG
+    )
+
+
+@lru_cache(maxsize=None)
+def _layouts_and_positions(tree: AirwayTree, node: str) -> tuple[tuple[Layout, ...], dict[str, Point]]:
+    positions: dict[str, Point] = {}
+    for c in orifices(tree, node):
+        cx, cy = tree.image_direction(c)
+        positions[c] = (cx, cy)
+        for g in orifices(tree, c):
+            gx, gy = tree.image_direction(g)
+            positions[g] = (cx + ORIFICE_OFFSET * gx, cy + ORIFICE_OFFSET * gy)
+    base = sorted(orifices(tree, node), key=lambda c: positions[c][0])
+    expandable = [c for c in base if tree.branch(c).in_model and len(orifices(tree, c)) >= 2]
     options = []
     for r in range(len(expandable) + 1):
         for expanded in combinations(expandable, r):
-            layout = tuple(g for c in children for g in (tree.children(c) if c in expanded else (c,)))
-            options.append((layout, expanded))
-    return options
+            labels = [g for c in base for g in (orifices(tree, c) if c in expanded else (c,))]
+            options.append((tuple(sorted(labels, key=lambda g: positions[g][0])), expanded))
+    return tuple(options), positions
 
 
-def layout_size(tree: AirwayTree, node: str, n_visible: int) -> int:
-    """The number of labels the count calls for: the largest layout size not above ``n_visible``, or
-    the number of children when ``n_visible`` does not exceed them."""
-    sizes = [len(layout) for layout, _ in all_layouts(tree, node)]
-    if n_visible <= len(tree.children(node)):
-        return len(tree.children(node))
-    return max(n for n in sizes if n <= n_visible)
+def all_layouts(tree: AirwayTree, node: str) -> list[Layout]:
+    """Every label layout at ``node``, labels left to right: ``(layout, expanded_children)`` pairs."""
+    return list(_layouts_and_positions(tree, node)[0])
 
 
-def layouts(tree: AirwayTree, node: str, n_visible: int) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
-    """The candidate left-to-right label layouts at ``node`` for ``n_visible`` active tracked lumens.
-
-    Returns ``(layout, expanded_children)`` pairs: all with the same number of labels, the largest
-    number not above ``n_visible`` (the children alone when ``n_visible`` does not exceed them).
-    """
-    size = layout_size(tree, node, n_visible)
-    return [(layout, expanded) for layout, expanded in all_layouts(tree, node) if len(layout) == size]
+def label_positions(tree: AirwayTree, node: str) -> dict[str, Point]:
+    """The nominal image position (x right, y down, unit = one orifice's offset) of every label at ``node``."""
+    return _layouts_and_positions(tree, node)[1]
 
 
 def associate(tracks: Sequence[Track], node: str, tree: AirwayTree) -> dict[int, str | None]:
     """The label of every track (by id) when the scope was last at ``node``; None for unlabelled."""
     if not tracks:
         return {}
-    size = layout_size(tree, node, sum(1 for t in tracks if t.active))
+    positions = label_positions(tree, node)
     candidates = []
     for layout, expanded in all_layouts(tree, node):
-        if len(layout) < size:
-            continue
-        labels, inversions = _label_layout(tracks, layout)
+        labels, misfit = _label_layout(tracks, layout, positions)
         kept = sum(1 for t in tracks if t.label is not None and labels[t.id] == t.label)
+        labelled = sum(1 for t in tracks if t.active and labels[t.id] is not None)
         expanded_length = sum(tree.branch(c).length_mm.nominal for c in expanded)
-        candidates.append(((-kept, len(layout), inversions, expanded_length), labels))
+        candidates.append(((-kept, -labelled, len(layout), misfit, expanded_length), labels))
     return min(candidates, key=lambda c: c[0])[1]
 
 
-def _label_layout(tracks: Sequence[Track], layout: Sequence[str]) -> tuple[dict[int, str | None], int]:
-    """Labels for ``tracks`` within one layout, and the left-right inversions of the result."""
-    rank = {label: i for i, label in enumerate(layout)}
+def _label_layout(
+    tracks: Sequence[Track], layout: Sequence[str], positions: dict[str, Point]
+) -> tuple[dict[int, str | None], float]:
+    """Labels for ``tracks`` within one layout, and the misfit (1 - correlation) of the labelled ones."""
     labels: dict[int, str | None] = {}
-    kept: list[tuple[float, int]] = []  # (centre x, layout rank) of the tracks keeping their label
     for t in sorted(tracks, key=lambda t: t.id):  # the oldest track wins a duplicated label
-        if t.label in rank and t.label not in labels.values():
+        if t.label in layout and t.label not in labels.values():
             labels[t.id] = t.label
-            kept.append((t.box.center[0], rank[t.label]))
     for t in tracks:
         labels.setdefault(t.id, None)
-    new = sorted((t for t in tracks if t.active and labels[t.id] is None), key=lambda t: (t.box.center[0], t.id))
+    active = [t for t in tracks if t.active]
+    kept = [(t.box.center, positions[labels[t.id]]) for t in active if labels[t.id] is not None]
+    new = sorted((t for t in active if labels[t.id] is None), key=lambda t: (t.box.center[0], t.id))
     free = [label for label in layout if label not in labels.values()]
-    inversions = sum(1 for (xa, ra), (xb, rb) in combinations(kept, 2) if (xa - xb) * (ra - rb) < 0)
-    if sum(1 for t in tracks if t.active) < 2 or not new or not free:
-        return labels, inversions
-    cost = np.array(
-        [[sum(1 for xk, rk in kept if (t.box.center[0] - xk) * (rank[f] - rk) < 0) for f in free] for t in new]
-    )
-    pairs, extra = _monotone_match(cost)
-    for i, j in pairs:
-        if cost[i, j] == 0:  # a new label never contradicts the left-to-right order of the kept ones
-            labels[new[i].id] = free[j]
-    return labels, inversions + extra
+    if len(active) < 2 or not new or not free:
+        return labels, _misfit(kept)
+    fit = _similarity(kept)
+    if fit is not None:  # two or more kept labels: turn the free labels' positions by the roll they show
+        scale, centre_p, centre_q = fit
+        turn = scale / abs(scale)
+        kept = [(p, _turn(q, turn)) for p, q in kept]
+        free_at = {f: _turn(positions[f], turn) for f in free}
+        off = {
+            (t.id, f): abs(complex(*t.box.center) - centre_p - scale * (complex(*positions[f]) - centre_q)) / abs(scale)
+            for t in new for f in free
+        }
+    else:
+        free_at = {f: positions[f] for f in free}
+        off = {}
+    # Exhaustive: the tree has at most five labels in a layout, so a few hundred candidates at worst.
+    for k in range(min(len(new), len(free)), 0, -1):
+        best: tuple[float, tuple[Track, ...], tuple[str, ...]] | None = None
+        for chosen in combinations(new, k):
+            for names in permutations(free, k):
+                if any(off.get((t.id, f), 0.0) > MAX_NEW_LABEL_OFFSET for t, f in zip(chosen, names)):
+                    continue
+                pairs = [(t.box.center, free_at[f]) for t, f in zip(chosen, names)]
+                if not _consistent(pairs, kept):
+                    continue
+                misfit = _misfit(kept + pairs)
+                if best is None or misfit < best[0] - 1e-12:
+                    best = (misfit, chosen, names)
+        if best is not None:
+            for t, f in zip(best[1], best[2]):
+                labels[t.id] = f
+            return labels, best[0]
+    return labels, _misfit(kept)
 
 
-def _monotone_match(cost: np.ndarray) -> tuple[list[tuple[int, int]], int]:
-    """Order-preserving matching of all rows or all columns (whichever are fewer) at least cost.
+def _consistent(pairs: list[tuple[Point, Point]], kept: list[tuple[Point, Point]]) -> bool:
+    """Every pair of (box centre, label position) involving a new one points the way its labels do,
+    within MAX_PAIR_ANGLE_DEG."""
+    for i, (p, q) in enumerate(pairs):
+        for p2, q2 in pairs[i + 1 :] + kept:
+            dp, dq = (p[0] - p2[0], p[1] - p2[1]), (q[0] - q2[0], q[1] - q2[1])
+            dot = dp[0] * dq[0] + dp[1] * dq[1]
+            if dot <= MIN_PAIR_COS * math.hypot(*dp) * math.hypot(*dq):
+                return False
+    return True
 
-    Rows are tracks left to right, columns free labels in layout order; a matching pairs row i with
-    column j and row i' > i with column j' > j. Equal costs prefer the leftmost tracks and the first
-    labels. Dynamic programming, O(rows x columns).
-    """
-    transpose = cost.shape[0] > cost.shape[1]
-    c = cost.T if transpose else cost
-    n, m = c.shape  # n <= m: every row is matched, some columns are skipped
-    best = np.full((n + 1, m + 1), np.inf)
-    best[0, :] = 0.0
-    for i in range(1, n + 1):
-        for j in range(i, m + 1):
-            best[i, j] = min(best[i, j - 1], best[i - 1, j - 1] + c[i - 1, j - 1])
-    pairs = []
-    i, j = n, m
-    while i > 0:
-        if j > i and best[i, j] == best[i, j - 1]:
-            j -= 1  # column j unused: prefer leaving the later columns free
-        else:
-            pairs.append((i - 1, j - 1))
-            i, j = i - 1, j - 1
-    pairs.reverse()
-    if transpose:
-        pairs = [(b, a) for a, b in pairs]
-    return pairs, int(best[n, m])
+
+def _centred(pairs: list[tuple[Point, Point]]) -> list[tuple[Point, Point]]:
+    n = len(pairs)
+    px, py = sum(p[0] for p, _ in pairs) / n, sum(p[1] for p, _ in pairs) / n
+    qx, qy = sum(q[0] for _, q in pairs) / n, sum(q[1] for _, q in pairs) / n
+    return [((p[0] - px, p[1] - py), (q[0] - qx, q[1] - qy)) for p, q in pairs]
+
+
+def _misfit(pairs: list[tuple[Point, Point]]) -> float:
+    """1 - the correlation of box centres and label positions (0: same layout up to shift and scale)."""
+    if len(pairs) < 2:
+        return 0.0
+    c = _centred(pairs)
+    dot = sum(p[0] * q[0] + p[1] * q[1] for p, q in c)
+    norm = math.sqrt(sum(p[0] ** 2 + p[1] ** 2 for p, _ in c) * sum(q[0] ** 2 + q[1] ** 2 for _, q in c))
+    return 1.0 - dot / norm if norm > 0.0 else 1.0
+
+
+def _similarity(kept: list[tuple[Point, Point]]) -> tuple[complex, complex, complex] | None:
+    """The least-squares scale-and-turn (a complex factor) taking the kept labels' positions onto their
+    boxes, with both centroids; None with fewer than two kept labels or all at one position."""
+    if len(kept) < 2:
+        return None
+    cp = sum(complex(*p) for p, _ in kept) / len(kept)
+    cq = sum(complex(*q) for _, q in kept) / len(kept)
+    dq = [complex(*q) - cq for _, q in kept]
+    norm = sum(abs(d) ** 2 for d in dq)
+    if norm < 1e-12:
+        return None
+    scale = sum((complex(*p) - cp) * d.conjugate() for (p, _), d in zip(kept, dq)) / norm
+    return (scale, cp, cq) if abs(scale) > 1e-12 else None
+
+
+def _turn(q: Point, turn: complex) -> Point:
+    z = complex(*q) * turn
+    return (z.real, z.imag)

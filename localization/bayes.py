@@ -14,17 +14,19 @@ changed (the paper: "the number of active and inactive tracked lumens"). Every f
 names one *target* node, the node the lumens say the scope is at, and the likelihood ``miss`` of every
 other node:
 
-* forward, and every labelled active lumen lies in one child ``c`` of S_{t-1} (its label is ``c`` or one
-  of ``c``'s children, given at the branching point, see :mod:`localization.association`; unlabelled
-  lumens are ignored): the scope has gone through the branching point into ``c``. Target = ``c``. The
-  paper states this for "the number of active tracked lumens goes back to one" with the child's label;
-  the same holds when what stays in view is two or more of ``c``'s own orifices (grandchild labels):
-  on the simulator, deeper than the main bronchi, the entered branch always shows its next branching
-  point (segmental orifices included), so the count never goes back to one. ``miss_strong`` while
-  lost tracks remain (the other lumens were seen less than M_track frames ago), ``miss_weak`` once
-  they have been dropped (the scope pushed on with that lumen alone in view). With
-  ``grandchild_strong`` (the default), grandchild labels in view count as strong too: seeing the
-  child's own orifices and not its sibling is only possible from inside the child.
+* forward, and every labelled active lumen lies in one model child ``c`` of S_{t-1} (its label is ``c``
+  or one of ``c``'s orifices, model or segmental, given at the branching point, see
+  :mod:`localization.association`; unlabelled lumens are ignored; a lumen labelled with a segmental
+  orifice of S_{t-1} itself, such as LB3 at TriLUL, says the scope is still at the branching point): the
+  scope has gone through the branching point into ``c``. Target = ``c``. The paper states this for "the
+  number of active tracked lumens goes back to one" with the child's label; the same holds when what
+  stays in view is two or more of ``c``'s own orifices (grandchild labels): on the simulator, deeper
+  than the main bronchi, the entered branch always shows its next branching point (segmental orifices
+  included), so the count never goes back to one. ``miss_strong`` while lost tracks remain (the other
+  lumens were seen less than M_track frames ago), ``miss_weak`` once they have been dropped (the scope
+  pushed on with that lumen alone in view). With ``grandchild_strong`` (the default), grandchild labels
+  in view count as strong too: seeing the child's own orifices and not its sibling is only possible from
+  inside the child.
 * backward, two or more active lumens, and the active count rose from one to two or more within the
   last ``rise_window`` frames: the scope has retracted into the parent's branching point. Target =
   parent of S_{t-1}, ``miss_backward``. A rise moves the location once: a committed location change
@@ -74,6 +76,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from localization.association import entered_child, orifices
 from localization.tree import AirwayTree
 from localization.types import Direction, Track
 
@@ -210,7 +213,7 @@ class TopologicalFilter:
             entered = self.entered_child(here, obs.active_labels)
             if entered is not None:
                 deeper = self.grandchild_strong and any(
-                    label in self.tree.children(entered) for label in obs.active_labels)
+                    label in orifices(self.tree, entered) for label in obs.active_labels)
                 return entered, self.miss_strong if obs.n_lost > 0 or deeper else self.miss_weak
         parent = self.tree.parent(here)
         if (
@@ -224,19 +227,8 @@ class TopologicalFilter:
 
     def entered_child(self, here: str, labels: Sequence[str | None]) -> str | None:
         """The child of ``here`` that every labelled active lumen lies in (as itself or as one of its
-        children), or None: no labelled lumen, or labels in different children or elsewhere."""
-        kids = self.tree.children(here)
-        found = set()
-        for label in labels:
-            if label is None:
-                continue
-            if label in kids:
-                found.add(label)
-            elif label in self.tree.grandchildren(here):
-                found.add(str(self.tree.parent(label)))
-            else:
-                return None
-        return found.pop() if len(found) == 1 else None
+        orifices), or None: no labelled lumen, or labels in different children or elsewhere."""
+        return entered_child(self.tree, here, labels)
 
     def likelihood(self, obs: Observation, direction: Direction) -> np.ndarray:
         """P(Z_t | k) for every node, up to a constant."""

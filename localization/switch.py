@@ -11,7 +11,12 @@ I_change, and rejected otherwise (the previous belief and location are kept). ``
 30 fps; the paper used 10) and the recount rule below were chosen on the simulator's training
 sequences with ``python -m localization.tuning --data data/sim/train --stage switch``: mean accuracy
 0.841 against 0.830 without module D, where the paper's ``n_f = 10`` with the exact recount gave 0.801
-(it rejected real switches whose orifice count had flickered).
+(it rejected real switches whose orifice count had flickered). Re-run after module B learnt the
+segmental orifices (:mod:`localization.association`), the same grid puts every point of module D below
+BT on the training sequences (0.921 without D; best 0.914, ``n_f=5, threshold=0.5``): with fewer wrong
+labels there are fewer wrong switches to reject, and every held switch is a correct one delayed. The
+defaults were kept (on the test sequences BT+D 92.5 %, BT 92.5 %; the tuned point gives the same); what
+module D should verify once module B is this good is open.
 
 Choices where the paper is vague, and why:
 

@@ -12,6 +12,7 @@ orifices; a tip inside one is labelled with its nearest model ancestor (:meth:`A
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -211,6 +212,20 @@ class AirwayTree:
         """Every branch opening at a node's branching point (model and segmental)."""
         return self.children(node) + self.segmental_children(node)
 
+    def image_direction(self, branch: str) -> tuple[float, float]:
+        """Where a branch's orifice lies, as a unit vector in image coordinates (x right, y down), on the
+        tip camera looking down its parent with the scope upright (from the nominal azimuth)."""
+        az = math.radians(self._branches[branch].azimuth_deg.nominal)
+        return (math.cos(az), -math.sin(az))
+
+    def child_toward(self, node: str, branch: str) -> str | None:
+        """The branch opening at ``node``'s branching point on the way to ``branch`` (which lies below
+        ``node``), else None."""
+        path = self.path_from_root(branch)
+        if node not in path[:-1]:
+            return None
+        return path[path.index(node) + 1]
+
     def grandchildren(self, node: str) -> tuple[str, ...]:
         """Model grandchildren, left to right (children's children in the children's order)."""
         return tuple(g for c in self.children(node) for g in self.children(c))
@@ -238,22 +253,16 @@ class AirwayTree:
             k += 1
         return up[k - 1 :][::-1] + down[k:]
 
-    @cached_property
-    def _preorder(self) -> dict[str, int]:
-        order: dict[str, int] = {}
-        stack = [self.root]
-        while stack:
-            node = stack.pop()
-            order[node] = len(order)
-            stack.extend(reversed(self.children(node)))
-        return order
-
     def left_of(self, a: str, b: str) -> bool:
-        """True when model node ``a`` lies left of ``b`` as seen with the scope upright (neither may be
-        an ancestor of the other: then they have no left-right order and this raises ValueError)."""
+        """True when branch ``a`` lies left of ``b`` as seen with the scope upright: the branch towards
+        ``a`` at their common branching point opens left of the one towards ``b`` (nominal azimuths;
+        for model children this is ``children_left_to_right``). Neither may be an ancestor of the
+        other: then they have no left-right order and this raises ValueError."""
         if self.is_ancestor(a, b) or self.is_ancestor(b, a):
             raise ValueError(f"{a} and {b} lie on one path from the root; they have no left-right order")
-        return self._preorder[a] < self._preorder[b]
+        up, down = self.path_from_root(a), self.path_from_root(b)
+        k = next(i for i, (x, y) in enumerate(zip(up, down)) if x != y)
+        return self.image_direction(up[k])[0] < self.image_direction(down[k])[0]
 
     def is_ancestor(self, ancestor: str, name: str) -> bool:
         """True when ``ancestor`` lies on the path from the root to ``name`` (a node is its own ancestor)."""

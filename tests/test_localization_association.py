@@ -1,10 +1,14 @@
-"""Module B: left-to-right labelling, children vs grandchildren layouts, persistence under roll."""
+"""Module B: labelling by the orifices' layout (left to right and beyond), children vs grandchildren
+layouts, segmental orifices, persistence under roll."""
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-from localization.association import associate, layouts
+import numpy as np
+import pytest
+
+from localization.association import all_layouts, associate, label_positions, orifices
 from localization.synthetic import warp_box
 from localization.tracking import IoUTracker
 from localization.types import Box, Track
@@ -24,6 +28,17 @@ def labels_by_x(tracks, result):
     return [result[t.id] for t in sorted(tracks, key=lambda t: t.box.center[0])]
 
 
+def at_positions(tree, node, names, *, labels=None, roll_deg=0.0, scale=60.0, extra=()):
+    """Tracks where the tree file puts the orifices ``names`` seen from ``node`` (turned by ``roll_deg``),
+    then tracks at the pixel positions ``extra``; ids 100, 101, ..."""
+    pos = label_positions(tree, node)
+    c, s = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+    points = [(128 + scale * (c * pos[n][0] - s * pos[n][1]), 128 + scale * (s * pos[n][0] + c * pos[n][1])) for n in names]
+    points += list(extra)
+    labels = labels or [None] * len(points)
+    return [Track(id=100 + i, box=box_at(x, y, 8), label=lab) for i, ((x, y), lab) in enumerate(zip(points, labels))]
+
+
 def test_two_lumens_at_the_carina_are_left_and_right_main_bronchi(tree):
     tracks = tracks_at(190, 60)
     assert labels_by_x(tracks, associate(tracks, "TRA", tree)) == ["LMB", "RMB"]
@@ -39,14 +54,40 @@ def test_a_lone_lumen_keeps_the_label_it_was_given(tree):
     assert associate(tracks, "TRA", tree) == {tracks[0].id: "RMB"}
 
 
-def test_layouts_replace_a_child_by_its_children_in_place(tree):
-    assert layouts(tree, "TRA", 2) == [(("LMB", "RMB"), ())]
-    three = {layout for layout, _ in layouts(tree, "TRA", 3)}
-    assert three == {("TriLUL", "LLB6", "RMB"), ("LMB", "BI", "TriRUL")}
-    assert [layout for layout, _ in layouts(tree, "TRA", 4)] == [("TriLUL", "LLB6", "BI", "TriRUL")]
-    assert [layout for layout, _ in layouts(tree, "TRA", 9)] == [("TriLUL", "LLB6", "BI", "TriRUL")]
-    # LLB6 has a single model child: expanding it would not change the count.
-    assert [layout for layout, _ in layouts(tree, "LMB", 3)] == [("LB1+2", "LB4+5", "LLB6")]
+def test_layouts_replace_a_child_by_its_orifices_in_place(tree):
+    at_tra = {layout for layout, _ in all_layouts(tree, "TRA")}
+    assert at_tra == {("LMB", "RMB"), ("TriLUL", "LLB6", "RMB"), ("LMB", "BI", "TriRUL"), ("TriLUL", "LLB6", "BI", "TriRUL")}
+    # From LMB, TriLUL resolves into its three orifices (LB3 is not a model node); LLB6 shows only
+    # TriLLB (LB6 leaves on the side wall), so it is never expanded.
+    at_lmb = {frozenset(layout) for layout, _ in all_layouts(tree, "LMB")}
+    assert at_lmb == {frozenset({"TriLUL", "LLB6"}), frozenset({"LB1+2", "LB3", "LB4+5", "LLB6"})}
+
+
+def test_segmental_orifices_are_labels_but_side_openings_are_not(tree):
+    assert set(orifices(tree, "TriLUL")) == {"LB1+2", "LB3", "LB4+5"}
+    assert set(orifices(tree, "BI")) == {"RLL7", "RB4+5"}  # RB6 leaves at 70 degrees
+    assert set(orifices(tree, "RLL7")) == {"TriRLL", "RB7"}
+
+
+@pytest.mark.parametrize(
+    "node, names",
+    [
+        ("TRA", ["TriLUL", "LLB6", "BI", "TriRUL"]),  # four lumens from the trachea are all grandchildren
+        ("TriLUL", ["LB1+2", "LB3", "LB4+5"]),  # a trifurcation: each orifice its own label, LB3 included
+        ("TriRUL", ["RB1", "RB2", "RB3"]),  # at a model leaf, the lumens are its segmental orifices
+    ],
+)
+def test_lumens_where_the_tree_file_puts_orifices_get_their_labels(tree, node, names):
+    tracks = at_positions(tree, node, names)
+    result = associate(tracks, node, tree)
+    assert [result[t.id] for t in tracks] == names
+
+
+def test_orifices_one_above_the_other_are_told_apart(tree):
+    # From LMB, TriLUL opens up-left and LLB6 down-left: their left-to-right order is a coin toss, their
+    # vertical order is not. Put LLB6's lumen slightly left of TriLUL's.
+    tracks = [Track(id=1, box=box_at(90, 70)), Track(id=2, box=box_at(80, 190))]
+    assert associate(tracks, "LMB", tree) == {1: "TriLUL", 2: "LLB6"}
 
 
 def test_three_lumens_from_the_trachea_expand_the_nearer_branching_point(tree):
@@ -55,40 +96,55 @@ def test_three_lumens_from_the_trachea_expand_the_nearer_branching_point(tree):
     assert labels_by_x(tracks, associate(tracks, "TRA", tree)) == ["LMB", "BI", "TriRUL"]
 
 
-def test_four_lumens_from_the_trachea_are_all_grandchildren(tree):
-    tracks = tracks_at(30, 90, 150, 220)
-    assert labels_by_x(tracks, associate(tracks, "TRA", tree)) == ["TriLUL", "LLB6", "BI", "TriRUL"]
+def test_more_lumens_than_labels_leaves_the_one_off_the_layout_unlabelled(tree):
+    # LB1+2 opens into LB1 (up) and LB2 (down); a third lumen on the right fits neither.
+    tracks = [Track(id=1, box=box_at(120, 40)), Track(id=2, box=box_at(130, 210)), Track(id=3, box=box_at(220, 128))]
+    assert associate(tracks, "LB1+2", tree) == {1: "LB1", 2: "LB2", 3: None}
 
 
-def test_more_lumens_than_labels_leaves_the_rightmost_unlabelled(tree):
-    tracks = tracks_at(40, 120, 200)
-    # At BI: children RLL7 (one model child) and RB4+5 (a leaf): no layout has three labels.
-    assert labels_by_x(tracks, associate(tracks, "BI", tree)) == ["RLL7", "RB4+5", None]
+def test_labels_follow_the_roll_that_kept_labels_show(tree):
+    # LB1+2 and LB4+5 were labelled before the scope rolled a quarter turn; LB3 then appears where the
+    # rolled layout puts it. Unrolled, that spot would be LB4+5's side of LB1+2, not LB3's.
+    names = ["LB1+2", "LB4+5", "LB3"]
+    tracks = at_positions(tree, "TriLUL", names, labels=["LB1+2", "LB4+5", None], roll_deg=90.0)
+    assert associate(tracks, "TriLUL", tree)[tracks[2].id] == "LB3"
 
 
-def test_no_labels_at_a_leaf(tree):
-    tracks = tracks_at(60, 190)
-    assert set(associate(tracks, "TriRUL", tree).values()) == {None}
+def test_a_new_label_goes_only_where_the_kept_ones_put_it(tree):
+    # From LMB with TriLUL's three orifices labelled, LLB6's label is free. A blob just below LB1+2 (LLB6
+    # is far below the trifurcation) stays unlabelled; one where LLB6 lies takes it.
+    kept = ["LB1+2", "LB3", "LB4+5"]
+    pos = label_positions(tree, "LMB")
+    near = (128 + 60 * pos["LB1+2"][0] - 10, 128 + 60 * pos["LB1+2"][1] + 40)
+    tracks = at_positions(tree, "LMB", kept, labels=kept + [None], extra=[near])
+    assert associate(tracks, "LMB", tree)[tracks[3].id] is None
+    tracks = at_positions(tree, "LMB", kept + ["LLB6"], labels=kept + [None])
+    assert associate(tracks, "LMB", tree)[tracks[3].id] == "LLB6"
 
 
 def test_kept_labels_choose_the_layout(tree):
-    # LMB and RMB tracked; a third lumen appears right of RMB: RMB resolves into BI and TriRUL, LMB
-    # keeps its label (the layout keeping LMB agrees with the left-to-right order, the one keeping
-    # RMB would put LLB6 right of RMB).
+    # LMB and RMB tracked; a third lumen appears right of RMB: the labelled lumens keep their labels
+    # (a spare blob does not resolve RMB), the new one stays unlabelled.
     tracks = tracks_at(60, 180, 220, labels=["LMB", "RMB", None])
+    assert labels_by_x(tracks, associate(tracks, "TRA", tree)) == ["LMB", "RMB", None]
+    # Once RMB's lumen has split into two new tracks, RMB resolves into BI and TriRUL and LMB keeps its
+    # label (the layout keeping LMB labels all three; the one expanding LMB would put LLB6 right of
+    # RMB's orifices).
+    tracks = tracks_at(60, 180, 220, labels=["LMB", None, None])
     assert labels_by_x(tracks, associate(tracks, "TRA", tree)) == ["LMB", "BI", "TriRUL"]
 
 
 def test_which_extra_lumen_gets_the_free_label_follows_the_kept_ones(tree):
     # At BI (labels RLL7, RB4+5) with three lumens: RLL7 is kept in the middle. The free label RB4+5
-    # lies right of RLL7 in the tree order, so it goes to the lumen right of RLL7, not the leftmost.
+    # lies right of RLL7, so it goes to the lumen right of RLL7, not the leftmost; the spare lumen does
+    # not make RLL7's lumen resolve into RLL7's own orifices (that would drop its kept label).
     tracks = tracks_at(150, 40, 200, labels=["RLL7", None, None])
     assert labels_by_x(tracks, associate(tracks, "BI", tree)) == [None, "RLL7", "RB4+5"]
 
 
 def test_labels_of_the_previous_location_are_replaced_after_a_switch(tree):
-    tracks = tracks_at(60, 190, labels=["LMB", "RMB"])
-    assert labels_by_x(tracks, associate(tracks, "LMB", tree)) == ["TriLUL", "LLB6"]
+    tracks = [Track(id=1, box=box_at(90, 70), label="LMB"), Track(id=2, box=box_at(80, 190), label="RMB")]
+    assert associate(tracks, "LMB", tree) == {1: "TriLUL", 2: "LLB6"}
 
 
 def test_a_duplicated_label_goes_to_the_older_track(tree):
@@ -102,14 +158,14 @@ def test_a_duplicated_label_goes_to_the_older_track(tree):
 
 
 def test_a_new_label_never_contradicts_the_order_of_the_kept_ones(tree):
-    # LB1+2 kept on the right; a new lumen appears on its left. The free labels (LB4+5, LLB6) both lie
-    # right of LB1+2 in the tree's order: the new lumen stays unlabelled.
+    # LB1+2 kept on the right; new lumens appear on its left. Every free label at LMB (LB3, LB4+5,
+    # LLB6) lies right of LB1+2 in the tree file: the new lumens stay unlabelled.
     tracks = tracks_at(200, 60, 120, labels=["LB1+2", None, None])
     result = labels_by_x(tracks, associate(tracks, "LMB", tree))
     assert result == [None, None, "LB1+2"]
-    # The same lumens with the new ones on the right take LB4+5 and LLB6, in order.
-    tracks = tracks_at(40, 120, 200, labels=["LB1+2", None, None])
-    assert labels_by_x(tracks, associate(tracks, "LMB", tree)) == ["LB1+2", "LB4+5", "LLB6"]
+    # The same lumens where the tree file puts them take LB3 and LB4+5.
+    tracks = at_positions(tree, "LMB", ["LB1+2", "LB3", "LB4+5"], labels=["LB1+2", None, None])
+    assert [associate(tracks, "LMB", tree)[t.id] for t in tracks] == ["LB1+2", "LB3", "LB4+5"]
 
 
 def test_a_lumen_count_that_drops_does_not_clear_valid_labels(tree):
@@ -136,3 +192,13 @@ def test_labels_persist_while_the_scope_rolls_half_a_turn(tree):
     by_label = {t.label: t.box.center[0] for t in tracker.tracks}
     assert by_label["LMB"] > by_label["RMB"]  # LMB is now on the right, and still LMB
     assert np.isclose(by_label["LMB"], 256 - 1 - 70, atol=2)
+
+
+def test_a_free_label_is_not_given_to_a_lumen_off_its_direction(tree):
+    # At RMB with BI labelled and TriRUL's lumen gone from view: TriRUL opens to the right of BI, so a
+    # new lumen above BI (the far end of BI itself, as the scope goes down it) stays unlabelled, where
+    # one to the right takes the label.
+    above = [Track(id=1, box=box_at(110, 150), label="BI"), Track(id=2, box=box_at(125, 90))]
+    assert associate(above, "RMB", tree)[2] is None
+    right = [Track(id=1, box=box_at(110, 150), label="BI"), Track(id=2, box=box_at(200, 140))]
+    assert associate(right, "RMB", tree)[2] == "TriRUL"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from localization.baselines import RULES, tracking_baseline
-from localization.baselines.common import entered_child, toward_child
+from localization.association import entered_child
 from localization.baselines.keuth import (
     CNNCheckpoint,
     KeuthLocalizer,
@@ -44,9 +44,12 @@ def changes(nodes: list[str]) -> list[tuple[int, str]]:
 
 # ------------------------------------------------------------------------------------------ helpers
 def test_the_child_a_label_leads_to(tree):
-    assert toward_child(tree, "TRA", "LMB") == "LMB"
-    assert toward_child(tree, "TRA", "TriLUL") == "LMB"  # a grandchild counts for its parent
-    assert toward_child(tree, "TRA", "LB1+2") is None and toward_child(tree, "LMB", "RMB") is None
+    assert tree.child_toward("TRA", "LMB") == "LMB"
+    assert tree.child_toward("TRA", "TriLUL") == "LMB"  # a grandchild counts for its parent
+    assert tree.child_toward("LMB", "RMB") is None and tree.child_toward("LMB", "LMB") is None
+    assert entered_child(tree, "LMB", ["LB3", "LB4+5"]) == "TriLUL"  # segmental orifices of a child count
+    assert entered_child(tree, "TriLUL", ["LB3"]) is None  # a segmental orifice of the node is no entry
+    assert entered_child(tree, "TriLUL", ["LB4", "LB5"]) == "LB4+5"
     assert entered_child(tree, "TRA", ["TriLUL", "LLB6", None]) == "LMB"
     assert entered_child(tree, "TRA", ["LMB", "RMB"]) is None
     assert entered_child(tree, "TRA", [None, None]) is None
@@ -139,8 +142,8 @@ def test_b3_counts_lost_tracks_and_never_favours_the_parent_on_this_tree(tree):
     rule = TianRule(tree)
     assert rule.step([track(0, "LMB"), track(1, "RMB", active=False)], FWD) == "TRA"
     assert rule.step([track(0, "LMB")], FWD) == "LMB"
-    # Module B only hands out children and grandchildren of the current node: no such label set moves
-    # the scope up (the module docstring's claim).
+    # Module B only hands out model labels among the children and grandchildren of the current node (B3
+    # leaves segmental labels out): no such label set moves the scope up (the module docstring's claim).
     for node in tree.nodes:
         labels = tree.children(node) + tree.grandchildren(node)
         for r in range(1, min(3, len(labels)) + 1):
@@ -165,7 +168,11 @@ def test_tracking_baselines_on_frames_share_modules_a_and_b(tree):
         assert all(e.probabilities.sum() == 1.0 and e.probabilities[tree.index(e.node)] == 1.0 for e in estimates)
     # B1/B3: the right lumen's track expires M_track = 5 frames after it leaves the view (frame 10).
     assert changes([e.node for e in run["B1"]]) == [(0, "TRA"), (14, "LMB")]
-    assert changes([e.node for e in run["B3"]]) == [(0, "TRA"), (14, "LMB")]
+    # B3 only descends: retracting, the carina's two lumens side by side are labelled from LMB, where two
+    # lumens side by side are LB1+2 and LB4+5 (TriLUL and LLB6 open one above the other), so B3 goes on
+    # down into TriLUL and never back up.
+    assert changes([e.node for e in run["B3"]])[:2] == [(0, "TRA"), (14, "LMB")]
+    assert all(tree.is_ancestor("LMB", e.node) for e in run["B3"][14:])
     # B2 reacts on the frame the lumen vanishes, and goes back when it reappears while retracting.
     assert changes([e.node for e in run["B2"]]) == [(0, "TRA"), (10, "LMB"), (30, "TRA")]
     assert [e.direction for e in run["B2"][1:20]] == [FWD] * 19

@@ -29,7 +29,9 @@ def changes(estimates) -> list[tuple[int, str]]:
 
 @pytest.fixture(scope="module")
 def walk() -> list[np.ndarray]:
-    return approach(3) + approach(4)
+    # The second branching point is turned as LMB's is in the tree file: TriLUL (the lumen followed)
+    # opens above LLB6, not beside it (two lumens side by side at LMB would be TriLUL's own orifices).
+    return approach(3) + [warp(f, 1.0, -90.0) for f in approach(4)]
 
 
 def test_walks_down_two_levels_and_back_up(walk):

@@ -13,7 +13,7 @@ location.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -24,25 +24,6 @@ from localization.flow import FlowEstimator, MotionSensor
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
 from localization.types import Direction, Estimate, Track
-
-
-def toward_child(tree: AirwayTree, node: str, label: str | None) -> str | None:
-    """The child of ``node`` on the way to ``label`` (a child or grandchild of ``node``), else None."""
-    if label in tree.children(node):
-        return label
-    if label in tree.grandchildren(node):
-        return tree.parent(label)
-    return None
-
-
-def entered_child(tree: AirwayTree, node: str, labels: Iterable[str | None]) -> str | None:
-    """The one child of ``node`` that all the given (non-None) labels lie in, else None.
-
-    None when there is no label, or when the labels lie in different children (the scope has not
-    committed to one of them), or when a label is not below ``node`` at all.
-    """
-    children = {toward_child(tree, node, label) for label in labels if label is not None}
-    return next(iter(children)) if len(children) == 1 and None not in children else None
 
 
 def one_hot(tree: AirwayTree, node: str) -> np.ndarray:

@@ -10,7 +10,7 @@ moves up. Choices where that is vague, and why:
   for. A drop while a new lumen appears in the same frame leaves the count unchanged: no step.
 * **Which child.** The lumens still tracked after the drop are the way the scope went: the step goes
   to the child of S_{t-1} that all their labels lie in (a grandchild label counts for its parent, see
-  :func:`~localization.baselines.common.entered_child`). With no labelled lumen left, or labels in
+  :func:`~localization.association.entered_child`). With no labelled lumen left, or labels in
   different children (a spurious detection expiring at a branching point), there is no child to step
   into and the location stays.
 """
@@ -19,7 +19,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from localization.baselines.common import LocationRule, entered_child
+from localization.association import entered_child
+from localization.baselines.common import LocationRule
 from localization.tree import AirwayTree
 from localization.types import Direction, Track
 

@@ -6,6 +6,8 @@ at each node in the bronchial tree model." Read as follows:
 * **Theoretically visible at node k**: what the camera can see from inside branch k, looking down it:
   k's own far end (one lumen, while in the tunnel), k's children (at its branching point) and k's
   grandchildren (through the children), as in module B.
+  Labels of segmental orifices (module B gives them, see :mod:`localization.association`) are left
+  out: B3 reasons over the 15-node model, whose visible sets name no segmental branch.
 * **Candidates** are S_{t-1}, its children and its parent: one edge a frame, as for every other method.
 * **Score**: the tracked labels (of every track, active or lost, so a lumen missed for a frame still
   counts) are treated as independent draws from the candidate's visible set: each label seen from k
@@ -15,7 +17,7 @@ at each node in the bronchial tree model." Read as follows:
   TriLUL and LLB6 alone (RMB out of view) say LMB; the lone lumen labelled LMB, once RMB's track has
   expired, says the scope has entered LMB. Ties, including no labelled track at all, keep S_{t-1}.
 
-Because module B only hands out children and grandchildren of S_{t-1}, no label set can favour the
+Because module B only hands out model labels among the children and grandchildren of S_{t-1}, no label set can favour the
 parent on this tree (every label is visible from S_{t-1} too, and S_{t-1}'s visible set is the smaller):
 B3 as specified only descends, which is the weakness of purely label-driven location the BronchoTop
 paper's Fig. 5 discussion points out. The parent stays a candidate so that the rule is the one stated
@@ -50,7 +52,7 @@ class TianRule(LocationRule):
         return sum(hit if label in visible else self._log_unexplained for label in labels)
 
     def step(self, tracks: Sequence[Track], direction: Direction) -> str:
-        labels = {t.label for t in tracks if t.label is not None}
+        labels = {t.label for t in tracks if t.label is not None and self.tree.branch(t.label).in_model}
         parent = self.tree.parent(self.node)
         candidates = [self.node, *self.tree.children(self.node), *([parent] if parent is not None else [])]
         scores = [self.score(c, labels) for c in candidates]

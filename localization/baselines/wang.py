@@ -11,7 +11,7 @@ determine whether the scope has moved forward or backward along the tree." Read 
   id: :class:`~localization.tracking.IoUTracker` issues increasing ids and never reuses one.
 * **Forward**: lumens vanished, none appeared, and optical flow says forward: advancing into one lumen
   pushes the others out of view. The scope enters the child of S_{t-1} that the labelled lumens still
-  in view lie in (:func:`~localization.baselines.common.entered_child`); with none, or several
+  in view lie in (:func:`~localization.association.entered_child`); with none, or several
   children, it stays.
 * **Backward**: lumens appeared, none vanished, and optical flow says backward: retracting out of a
   branch brings the parent's other orifices into view. The scope moves to the parent of S_{t-1} (the
@@ -29,7 +29,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import ClassVar
 
-from localization.baselines.common import LocationRule, entered_child
+from localization.association import entered_child
+from localization.baselines.common import LocationRule
 from localization.tree import AirwayTree
 from localization.types import Direction, Track
 
