@@ -317,24 +317,7 @@ class LumenDetector:
 
     def field_of_view(self, gray: np.ndarray) -> np.ndarray | None:
         """The uint8 mask (255 inside) of a round/octagonal field of view, or None when there is none."""
-        h, w = gray.shape
-        corners = gray[[0, 0, h - 1, h - 1], [0, w - 1, 0, w - 1]]
-        if int(corners.max()) > self.mask_level:
-            return None
-        # Flood the near-black regions that contain a corner (value 2); everything else is content.
-        regions = cv2.compare(gray, self.mask_level, cv2.CMP_LE) // 255
-        for seed in ((0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)):
-            if regions[seed[1], seed[0]] == 1:
-                cv2.floodFill(regions, None, seed, 2, flags=8)
-        content = cv2.compare(regions, 2, cv2.CMP_NE)
-        contours, _ = cv2.findContours(content, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        min_piece = _CONTENT_MIN_FRACTION * h * w
-        pieces = [c for c in contours if cv2.contourArea(c) >= min_piece]
-        fov = np.zeros((h, w), np.uint8)
-        if pieces:
-            cv2.fillConvexPoly(fov, cv2.convexHull(np.vstack(pieces)), 255)
-            fov = cv2.erode(fov, np.ones((2 * _RIM_EROSION_PX + 1,) * 2, np.uint8))
-        return fov
+        return field_of_view(gray, self.mask_level)
 
     def lumen_mask(self, gray: np.ndarray) -> np.ndarray:
         """The uint8 mask (1 = lumen) of the darkest intensity cluster inside the field of view."""
@@ -357,3 +340,26 @@ class LumenDetector:
             lumen = cv2.bitwise_and(lumen, lumen, mask=fov)
         lumen = cv2.morphologyEx(lumen, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         return lumen, fov, (float(upper[0]), float(upper[1]))
+
+
+def field_of_view(gray: np.ndarray, mask_level: int = 12, rim_px: int = _RIM_EROSION_PX) -> np.ndarray | None:
+    """The uint8 mask (255 inside, ``rim_px`` inside the rim) of a round/octagonal field of view on black,
+    or None when the frame has none (not all four corners at most ``mask_level``); see the module docstring."""
+    h, w = gray.shape
+    corners = gray[[0, 0, h - 1, h - 1], [0, w - 1, 0, w - 1]]
+    if int(corners.max()) > mask_level:
+        return None
+    # Flood the near-black regions that contain a corner (value 2); everything else is content.
+    regions = cv2.compare(gray, mask_level, cv2.CMP_LE) // 255
+    for seed in ((0, 0), (w - 1, 0), (0, h - 1), (w - 1, h - 1)):
+        if regions[seed[1], seed[0]] == 1:
+            cv2.floodFill(regions, None, seed, 2, flags=8)
+    content = cv2.compare(regions, 2, cv2.CMP_NE)
+    contours, _ = cv2.findContours(content, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    min_piece = _CONTENT_MIN_FRACTION * h * w
+    pieces = [c for c in contours if cv2.contourArea(c) >= min_piece]
+    fov = np.zeros((h, w), np.uint8)
+    if pieces:
+        cv2.fillConvexPoly(fov, cv2.convexHull(np.vstack(pieces)), 255)
+        fov = cv2.erode(fov, np.ones((2 * rim_px + 1,) * 2, np.uint8))
+    return fov

@@ -21,7 +21,11 @@ bronchus, steady insertion at 6 mm/s) the expansion has median +0.014 and 99.4% 
 ``forward``, 0.4% ``backward``; the detour's retraction in ``train02`` gives -0.03 to -0.1 on each of its
 frames. The sign is right, and insertion is 3.5 times the dead band: 0.002, 0.004 and 0.008 gave mean
 localization accuracies within 0.2 points of each other on the training sequences (0.831, 0.830,
-0.829), so the default stays.
+0.829), so the default stays. Inside a round or octagonal scope mask the weights are zero outside the
+field of view and within ``MASK_RIM_PX`` of its rim (:func:`gradient_weights`): under
+``appearance="strong"`` (mask on) the rim had held 66 % of a steady insertion's frames at ``still``,
+and BT+D with strong appearance and 20 mm breathing went from 66.3 to 89.3 % without it
+(``python -m localization.sweep --param appearance=none,strong --param breathing=0,20``).
 """
 
 from __future__ import annotations
@@ -31,7 +35,12 @@ from typing import Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from localization.detection import field_of_view
 from localization.types import Direction
+
+# Pixels of the small flow image left out inside a field-of-view mask's rim: the rim's blur after
+# downsampling plus the Sobel kernel's reach.
+MASK_RIM_PX = 3
 
 
 @runtime_checkable
@@ -61,10 +70,17 @@ class DISFlow:
 
 
 def gradient_weights(gray: np.ndarray) -> np.ndarray:
-    """Squared gradient magnitude (3x3 Sobel) of a grayscale image, the confidence of its flow."""
+    """Squared gradient magnitude (3x3 Sobel) of a grayscale image, the confidence of its flow, and zero
+    outside the field of view and on its rim when the frame has a round/octagonal mask (the rim is
+    the strongest edge in the frame and never moves: weighted in, it held the expansion near zero and
+    read two frames in three of a steady insertion as ``still`` under ``appearance="strong"``)."""
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    return gx * gx + gy * gy
+    weights = gx * gx + gy * gy
+    fov = field_of_view(gray, rim_px=MASK_RIM_PX)
+    if fov is not None:
+        weights[fov == 0] = 0.0
+    return weights
 
 
 def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:

@@ -75,3 +75,18 @@ def test_dis_is_a_flow_estimator_and_checks_its_inputs():
     assert isinstance(DISFlow(), FlowEstimator)
     with pytest.raises(ValueError, match="one shape"):
         DISFlow()(np.zeros((64, 64), np.uint8), np.zeros((32, 32), np.uint8))
+
+
+@pytest.mark.parametrize("kind", ["round", "octagon"])
+def test_a_zoom_behind_a_scope_mask_is_still_forward(kind):
+    # The mask's rim is the strongest edge in the frame and does not move with the scene: it must not
+    # hold the expansion at zero.
+    from localization.synthetic import image_mask
+
+    inside = image_mask(256, 256, kind) > 0
+    a_full, b_full = FRAME.copy(), warp(FRAME, 1.015)
+    a_full[~inside], b_full[~inside] = 0, 0
+    a, b = small(a_full), small(b_full)
+    direction, score = motion_direction(DISFlow()(a, b), image=a)
+    # Weighted in, the rim held this 1.5 % zoom at an expansion of 0.002 (``still``).
+    assert direction is Direction.FORWARD and score > 0.005, score
