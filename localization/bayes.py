@@ -210,7 +210,7 @@ class TopologicalFilter:
         """The node this observation points to, and ``P(Z | k)`` for every other node (the miss)."""
         here = self.node
         if direction is Direction.FORWARD:
-            entered = self.entered_child(here, obs.active_labels)
+            entered = entered_child(self.tree, here, obs.active_labels)
             if entered is not None:
                 deeper = self.grandchild_strong and any(
                     label in orifices(self.tree, entered) for label in obs.active_labels)
@@ -224,11 +224,6 @@ class TopologicalFilter:
         ):
             return parent, self.miss_backward
         return here, self.miss_strong
-
-    def entered_child(self, here: str, labels: Sequence[str | None]) -> str | None:
-        """The child of ``here`` that every labelled active lumen lies in (as itself or as one of its
-        orifices), or None: no labelled lumen, or labels in different children or elsewhere."""
-        return entered_child(self.tree, here, labels)
 
     def likelihood(self, obs: Observation, direction: Direction) -> np.ndarray:
         """P(Z_t | k) for every node, up to a constant."""

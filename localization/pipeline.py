@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from localization.association import associate
+from localization.association import associate, entered_child
 from localization.bayes import TopologicalFilter
 from localization.detection import LumenDetector, to_gray
 from localization.flow import FlowEstimator, MotionSensor
@@ -121,7 +121,7 @@ class BronchoTop:
         obs = self.filter.observe(tracks)
         # Module D's forward reference: a frame showing the branching point of the location the labels
         # were given at (two or more active lumens, not all inside one child of it).
-        branching = obs.n_active >= 2 and self.filter.entered_child(self.filter.node, obs.active_labels) is None
+        branching = obs.n_active >= 2 and entered_child(self.tree, self.filter.node, obs.active_labels) is None
         if self.verifier is not None and self.verifier.pending:
             belief = self.verifier.wait(obs.n_active)
         else:

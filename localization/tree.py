@@ -245,12 +245,17 @@ class AirwayTree:
             out.append(p)
         return out[::-1]
 
-    def path(self, start: str, goal: str) -> list[str]:
-        """Branches from ``start`` to ``goal`` through their lowest common ancestor, both ends included."""
-        up, down = self.path_from_root(start), self.path_from_root(goal)
+    def _fork(self, a: str, b: str) -> tuple[list[str], list[str], int]:
+        """The paths from the root to ``a`` and to ``b``, and how many branches they share."""
+        up, down = self.path_from_root(a), self.path_from_root(b)
         k = 0
         while k < min(len(up), len(down)) and up[k] == down[k]:
             k += 1
+        return up, down, k
+
+    def path(self, start: str, goal: str) -> list[str]:
+        """Branches from ``start`` to ``goal`` through their lowest common ancestor, both ends included."""
+        up, down, k = self._fork(start, goal)
         return up[k - 1 :][::-1] + down[k:]
 
     def left_of(self, a: str, b: str) -> bool:
@@ -260,8 +265,7 @@ class AirwayTree:
         other: then they have no left-right order and this raises ValueError."""
         if self.is_ancestor(a, b) or self.is_ancestor(b, a):
             raise ValueError(f"{a} and {b} lie on one path from the root; they have no left-right order")
-        up, down = self.path_from_root(a), self.path_from_root(b)
-        k = next(i for i, (x, y) in enumerate(zip(up, down)) if x != y)
+        up, down, k = self._fork(a, b)
         return self.image_direction(up[k])[0] < self.image_direction(down[k])[0]
 
     def is_ancestor(self, ancestor: str, name: str) -> bool:
