@@ -64,6 +64,22 @@ of the nominal anatomy. The slower values fixed that and, on the recorded sets, 
 to 84.5 % (train) and 87.2 to 88.8 % (test; BT+D 90.3 to 91.6 %), with
 ``python -m localization.evaluate --data data/sim/{train,test}``.
 
+**Evidence per expansion, not per frame.** The time constants above are frame counts at the training
+recordings' 6 mm/s. What has to elapse before an entry is believed is geometry (the tip crossing the
+branching point after the sibling left the view), so counted in frames the same hysteresis is 1.5 mm of
+insertion at 2 mm/s and 7.7 mm at 10 mm/s, and BT fell from 97.1 to 88.0 % between the two
+(``python -m localization.sweep --param speed=2,6,10 --methods BT``, anatomies 11 and 12, LB4+5). Each
+update therefore counts as ``w = |e| / expansion_unit`` frames (at most ``max_weight``), ``e`` the
+flow's relative scale change over the frame (:mod:`localization.flow`): transition ``I + w (T - I)``,
+likelihood ``P(Z|k)^w``. The integral of ``e`` is the log of how much closer the wall ahead came,
+independent of speed and, to first order, of airway calibre. ``expansion_unit = 0.014`` is the median
+expansion of one frame of the training recordings' steady insertion, so that their frames keep about
+the weight the time constants were tuned with; over 0.010-0.018 the training accuracy was 76.5, 92.4,
+93.0, 92.7, 92.2 % (0.010 let a transient sibling label enter LLB6 at LMB). With it, the same sweep
+cells give 96.0 % at 2 mm/s, 97.8 at 6 and 97.6 at 10, and ``expansion_unit=None`` counts frames as
+before. A frame without motion (red-out, pause) now moves nothing, where it used to pull the mass back
+to S_{t-1}: "no event" is evidence only while the scope moves.
+
 Invariants: the belief sums to one, is finite, and moves at most one edge of the tree per frame (the
 likelihood is positive everywhere and only reweights the predicted mass, so no floor that would put
 mass on unreachable nodes is needed: the normaliser is at least ``min(miss_strong, miss_weak)``).
@@ -149,6 +165,8 @@ class TopologicalFilter:
         miss_backward: float = 0.5,
         rise_window: int = 15,
         grandchild_strong: bool = True,
+        expansion_unit: float | None = 0.014,
+        max_weight: float = 3.0,
     ) -> None:
         widest = max(len(tree.children(n)) for n in tree.nodes)
         if not 0.0 <= p_forward <= 1.0 / widest:
@@ -160,12 +178,19 @@ class TopologicalFilter:
                 raise ValueError(f"{name} must be in (0, 1], got {value}")
         if rise_window < 1:
             raise ValueError(f"rise_window must be at least 1, got {rise_window}")
+        if expansion_unit is not None and not expansion_unit > 0.0:
+            raise ValueError(f"expansion_unit must be positive or None, got {expansion_unit}")
+        if not max_weight > 0.0 or max_weight * max(p_forward * widest, p_backward) > 1.0:
+            raise ValueError(f"max_weight must be positive and keep max_weight * p_forward * {widest} and "
+                             f"max_weight * p_backward at most 1, got {max_weight}")
         self.tree = tree
         self.miss_strong = miss_strong
         self.miss_weak = miss_weak
         self.miss_backward = miss_backward
         self.rise_window = rise_window
         self.grandchild_strong = grandchild_strong
+        self.expansion_unit = expansion_unit
+        self.max_weight = max_weight
         self._transition = {
             Direction.FORWARD: self._matrix(p_forward, forward=True),
             Direction.BACKWARD: self._matrix(p_backward, forward=False),
@@ -232,10 +257,22 @@ class TopologicalFilter:
         lik[self.tree.index(target)] = 1.0
         return lik
 
-    def propose(self, obs: Observation, direction: Direction) -> np.ndarray:
-        """The posterior this frame would give, without committing it (module D may hold it)."""
-        predicted = self._belief @ self._transition[direction]
-        posterior = predicted * self.likelihood(obs, direction)
+    def weight(self, expansion: float | None) -> float:
+        """How many frames' worth of evidence this frame is: ``|expansion| / expansion_unit``, at most
+        ``max_weight``; 1 without an expansion or with ``expansion_unit=None`` (frames counted)."""
+        if expansion is None or self.expansion_unit is None or not np.isfinite(expansion):
+            return 1.0
+        return min(abs(expansion) / self.expansion_unit, self.max_weight)
+
+    def propose(self, obs: Observation, direction: Direction, expansion: float | None = None) -> np.ndarray:
+        """The posterior this frame would give, without committing it (module D may hold it).
+
+        ``expansion``: the flow's relative scale change over the frame (:mod:`localization.flow`); the
+        step then counts as :meth:`weight` frames: transition ``I + w (T - I)``, likelihood ``P(Z|k)^w``.
+        """
+        w = self.weight(expansion)
+        predicted = self._belief + w * (self._belief @ self._transition[direction] - self._belief)
+        posterior = predicted * self.likelihood(obs, direction) ** w
         return posterior / posterior.sum()
 
     def commit(self, belief: np.ndarray) -> None:

@@ -11,17 +11,21 @@ expansion; bending translates it and roll rotates it. The flow is fitted with ``
 (c the image centre, ``t`` a translation) by least squares weighted by the image gradient (see
 :func:`motion_direction`); ``e``, the divergence about the centre over two, is the relative scale change
 per frame, insensitive to translation and to rotation about the centre (a rotation's flow is orthogonal
-to ``p - c``). ``e > 0`` is expansion, i.e. forward. The dead band (default 0.004, a 0.4% scale change
-per frame) gives ``still`` for the flow noise of a static scene, which on DIS at 64x64 stays near 0.001
-on a static frame with sensor noise and on rotations of a few degrees.
+to ``p - c``). ``e > 0`` is expansion, i.e. forward. The dead band (``DEAD_BAND`` = 0.002, a 0.2% scale
+change per frame) gives ``still`` for the flow noise of a static scene, which on DIS at 64x64 stays near
+0.001 on a static frame with sensor noise and on rotations of a few degrees. The expansion itself also
+goes to module C, which weighs each frame's evidence by it (:mod:`localization.bayes`).
 
 Checked against the simulator's training sequences, whose insertion is known from the labels (the node
 deepens only while advancing): over the first 700 frames of ``train01`` (trachea and left main
 bronchus, steady insertion at 6 mm/s) the expansion has median +0.014 and 99.4% of the frames come out
 ``forward``, 0.4% ``backward``; the detour's retraction in ``train02`` gives -0.03 to -0.1 on each of its
-frames. The sign is right, and insertion is 3.5 times the dead band: 0.002, 0.004 and 0.008 gave mean
+frames. The sign is right. Counting evidence per frame, dead bands of 0.002, 0.004 and 0.008 gave mean
 localization accuracies within 0.2 points of each other on the training sequences (0.831, 0.830,
-0.829), so the default stays. Inside a round or octagonal scope mask the weights are zero outside the
+0.829); with evidence weighted by expansion the dead band sets how slow an insertion still moves the
+location (at 2 mm/s, ``e`` is about 0.005 and half the frames fell inside 0.004): 0.002 gave 93.0 % on
+the training sequences against 92.9 with 0.004, and 96.0 against 93.9 % at 2 mm/s on the speed sweep's
+cells. Inside a round or octagonal scope mask the weights are zero outside the
 field of view and within ``MASK_RIM_PX`` of its rim (:func:`gradient_weights`): under
 ``appearance="strong"`` (mask on) the rim had held 66 % of a steady insertion's frames at ``still``,
 and BT+D with strong appearance and 20 mm breathing went from 66.3 to 89.3 % without it
@@ -41,6 +45,8 @@ from localization.types import Direction
 # Pixels of the small flow image left out inside a field-of-view mask's rim: the rim's blur after
 # downsampling plus the Sobel kernel's reach.
 MASK_RIM_PX = 3
+# |expansion| at or below which a frame is ``still`` (see the module docstring).
+DEAD_BAND = 0.002
 
 
 @runtime_checkable
@@ -110,7 +116,7 @@ def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:
 
 
 def motion_direction(
-    flow: np.ndarray, dead_band: float = 0.004, image: np.ndarray | None = None
+    flow: np.ndarray, dead_band: float = DEAD_BAND, image: np.ndarray | None = None
 ) -> tuple[Direction, float]:
     """Forward/backward/still from a flow field, with the expansion score it was decided on.
 
@@ -137,7 +143,7 @@ class MotionSensor:
     for something else (module D's siamese input) makes it once.
     """
 
-    def __init__(self, flow: FlowEstimator | None = None, small_size: int = 64, dead_band: float = 0.004) -> None:
+    def __init__(self, flow: FlowEstimator | None = None, small_size: int = 64, dead_band: float = DEAD_BAND) -> None:
         if small_size < 16:
             raise ValueError(f"small_size must be at least 16 pixels, got {small_size}")
         self.flow: FlowEstimator = flow if flow is not None else DISFlow()
@@ -152,12 +158,13 @@ class MotionSensor:
         """The ``small_size`` square copy the flow runs on."""
         return cv2.resize(gray, (self.small_size, self.small_size), interpolation=cv2.INTER_AREA)
 
-    def direction(self, small: np.ndarray) -> Direction:
-        """Direction from the previous small frame to ``small``, which becomes the previous one."""
+    def direction(self, small: np.ndarray) -> tuple[Direction, float]:
+        """Direction from the previous small frame to ``small``, which becomes the previous one, and the
+        expansion it was decided on (0 for the first frame)."""
         previous, self._previous = self._previous, small
         if previous is None:
-            return Direction.STILL
-        return motion_direction(self.flow(previous, small), self.dead_band, image=previous)[0]
+            return Direction.STILL, 0.0
+        return motion_direction(self.flow(previous, small), self.dead_band, image=previous)
 
     def __call__(self, gray: np.ndarray) -> Direction:
-        return self.direction(self.shrink(gray))
+        return self.direction(self.shrink(gray))[0]

@@ -34,7 +34,7 @@ import numpy as np
 from localization.association import associate, entered_child
 from localization.bayes import TopologicalFilter
 from localization.detection import LumenDetector, to_gray
-from localization.flow import FlowEstimator, MotionSensor
+from localization.flow import DEAD_BAND, FlowEstimator, MotionSensor
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
 from localization.types import Estimate
@@ -63,7 +63,7 @@ class BronchoTop:
         detector: LumenDetector | None = None,
         verifier: SwitchVerifier | None = None,
         small_size: int = 64,
-        dead_band: float = 0.004,
+        dead_band: float = DEAD_BAND,
         iou_threshold: float = 0.3,
         max_lost: int = 5,
         min_hits: int = 3,
@@ -116,7 +116,7 @@ class BronchoTop:
         t3 = perf_counter()
         tracks = self.tracker.set_labels(associate(tracks, self.filter.node, self.tree))
         t4 = perf_counter()
-        direction = self.motion.direction(small)
+        direction, expansion = self.motion.direction(small)
         t5 = perf_counter()
         obs = self.filter.observe(tracks)
         # Module D's forward reference: a frame showing the branching point of the location the labels
@@ -125,7 +125,7 @@ class BronchoTop:
         if self.verifier is not None and self.verifier.pending:
             belief = self.verifier.wait(obs.n_active)
         else:
-            belief = self.filter.propose(obs, direction)
+            belief = self.filter.propose(obs, direction, expansion)
             proposed = self.tree.nodes[int(np.argmax(belief))]
             here = self.filter.node
             if self.verifier is not None and proposed != here:

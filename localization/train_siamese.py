@@ -78,18 +78,32 @@ def load_sequence(directory: str | Path) -> RecordedSequence:
     return RecordedSequence(d.name, frames, frame_nodes, counts)
 
 
+PAIRINGS = ("count", "node")
+
+
 def make_pairs(
-    seq: RecordedSequence, indices: Sequence[int], window: int, rng: np.random.Generator
+    seq: RecordedSequence, indices: Sequence[int], window: int, rng: np.random.Generator, pairing: str = "count"
 ) -> list[tuple[int, int, float]]:
-    """``(i, j, target)`` pairs among ``indices`` of one sequence; target 1.0 = different, 0.0 = same."""
+    """``(i, j, target)`` pairs among ``indices`` of one sequence; target 1.0 = different, 0.0 = same.
+
+    ``pairing="count"`` (the paper's): different = one lumen against several, same = the same count
+    class at the same node. ``pairing="node"``: different = two nodes (the pair straddles a location
+    change), same = one node, whatever the counts.
+    """
+    if pairing not in PAIRINGS:
+        raise ValueError(f"pairing must be one of {', '.join(PAIRINGS)}, got {pairing!r}")
     usable = [i for i in indices if seq.counts[i] >= 1]
     allowed = set(usable)
     pairs = []
     for i in usable:
         near = [j for j in range(i - window, i + window + 1) if j != i and j in allowed]
-        multi = seq.counts[i] > 1
-        different = [j for j in near if (seq.counts[j] > 1) != multi]
-        same = [j for j in near if (seq.counts[j] > 1) == multi and seq.nodes[j] == seq.nodes[i]]
+        if pairing == "node":
+            different = [j for j in near if seq.nodes[j] != seq.nodes[i]]
+            same = [j for j in near if seq.nodes[j] == seq.nodes[i]]
+        else:
+            multi = seq.counts[i] > 1
+            different = [j for j in near if (seq.counts[j] > 1) != multi]
+            same = [j for j in near if (seq.counts[j] > 1) == multi and seq.nodes[j] == seq.nodes[i]]
         if different:
             pairs.append((i, int(rng.choice(different)), 1.0))
         if same:
@@ -114,7 +128,7 @@ class PairDataset(Dataset):
 
     @classmethod
     def from_sequences(cls, sequences: Sequence[RecordedSequence], *, window: int = 30, val_fraction: float = 0.2,
-                       seed: int = 0) -> tuple[PairDataset, PairDataset]:
+                       seed: int = 0, pairing: str = "count") -> tuple[PairDataset, PairDataset]:
         """Training and validation pairs: the last ``val_fraction`` of each sequence is validation."""
         if not 0.0 < val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
@@ -122,8 +136,8 @@ class PairDataset(Dataset):
         train_pairs, val_pairs = [], []
         for s, seq in enumerate(sequences):
             cut = int(round(len(seq.frames) * (1.0 - val_fraction)))
-            train_pairs += [(s, i, j, y) for i, j, y in make_pairs(seq, range(cut), window, rng)]
-            val_pairs += [(s, i, j, y) for i, j, y in make_pairs(seq, range(cut, len(seq.frames)), window, rng)]
+            train_pairs += [(s, i, j, y) for i, j, y in make_pairs(seq, range(cut), window, rng, pairing)]
+            val_pairs += [(s, i, j, y) for i, j, y in make_pairs(seq, range(cut, len(seq.frames)), window, rng, pairing)]
         return cls(sequences, train_pairs, augment=True, seed=seed), cls(sequences, val_pairs)
 
     def __len__(self) -> int:
@@ -261,6 +275,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64, help="pairs per optimiser step")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     parser.add_argument("--window", type=int, default=30, help="largest frame distance within a pair")
+    parser.add_argument("--pairing", choices=PAIRINGS, default="count",
+                        help="what a 'different' pair is: one lumen against several (count, the paper's) or "
+                        "two nodes (node)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="held-out tail of each sequence")
     parser.add_argument("--seed", type=int, default=0, help="seed for pairing, initialisation and shuffling")
     parser.add_argument("--threads", type=int, default=1, help="torch threads while training")
@@ -271,7 +288,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         sequences = [load_sequence(d) for d in args.data]
         train_set, val_set = PairDataset.from_sequences(sequences, window=args.window,
-                                                        val_fraction=args.val_fraction, seed=args.seed)
+                                                        val_fraction=args.val_fraction, seed=args.seed,
+                                                        pairing=args.pairing)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

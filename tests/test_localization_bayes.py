@@ -50,7 +50,8 @@ def test_invariants_over_random_observations(tree):
             rise_age=None if rng.random() < 0.5 else int(rng.integers(0, 8)),
         )
         before = f.belief
-        f.commit(f.propose(o, [FWD, BWD, STILL][int(rng.integers(0, 3))]))
+        expansion = None if rng.random() < 0.3 else float(rng.normal(0.0, 0.05))
+        f.commit(f.propose(o, [FWD, BWD, STILL][int(rng.integers(0, 3))], expansion))
         after = f.belief
         assert np.all(np.isfinite(after)) and after.min() >= 0.0 and abs(after.sum() - 1.0) < 1e-12
         support = {tree.nodes[i] for i in np.flatnonzero(before > 0)}
@@ -116,6 +117,35 @@ def test_defaults_hold_through_a_dropout_and_follow_a_real_entry(tree):
     entered = next(k for k in range(1, 60) if step(f2, obs(["LMB"], lost=int(k < 5)), FWD) == "LMB")
     assert 12 < entered <= 30
     assert f.node == "TRA"
+
+
+def frames_to_enter(tree: AirwayTree, expansion: float | None, **params) -> int:
+    """Frames of a strong entry into RMB, each with ``expansion``, until the estimate moves."""
+    f = TopologicalFilter(tree, **params)
+    for _ in range(100):
+        f.commit(f.propose(obs(["LMB", "RMB"]), FWD, expansion))
+    for k in range(1, 500):
+        f.commit(f.propose(obs(["RMB"], lost=1), FWD, expansion))
+        if f.node == "RMB":
+            return k
+    raise AssertionError("never entered")
+
+
+def test_evidence_counts_per_expansion_not_per_frame(tree):
+    # Five times the speed, five times the expansion per frame: the entry takes a fifth of the frames,
+    # i.e. the same insertion. Counting frames (expansion_unit=None) it takes the same frames.
+    slow, fast = frames_to_enter(tree, 0.004), frames_to_enter(tree, 0.020)
+    assert fast < slow and abs(slow - 5 * fast) <= 5, (slow, fast)
+    assert frames_to_enter(tree, 0.004, expansion_unit=None) == frames_to_enter(tree, 0.020, expansion_unit=None)
+    assert frames_to_enter(tree, 0.014) == frames_to_enter(tree, None)  # one unit of expansion is one frame
+
+
+def test_a_frame_without_motion_changes_nothing(tree):
+    f = TopologicalFilter(tree)
+    f.reset("LMB")
+    before = f.belief
+    for o, d in ((obs(["TriLUL"], lost=1), FWD), (obs(["LLB6", "TriLUL"], rise_age=0), BWD), (obs(), STILL)):
+        np.testing.assert_array_equal(f.propose(o, d, 0.0), before)
 
 
 def test_seeing_the_childs_own_branching_point_is_strong_evidence(tree):
@@ -187,7 +217,7 @@ def test_commit_rejects_invalid_beliefs(tree):
     "kwargs",
     [{"p_forward": 0.6}, {"p_forward": -0.1}, {"p_backward": 1.5}, {"miss_strong": 0.0}, {"miss_weak": 1.2},
      {"miss_backward": 0.0},
-     {"rise_window": 0}],
+     {"rise_window": 0}, {"expansion_unit": 0.0}, {"max_weight": 0.0}, {"max_weight": 100.0}],
 )
 def test_invalid_parameters(tree, kwargs):
     with pytest.raises(ValueError):

@@ -18,9 +18,10 @@ from localization.types import Direction
 PACKAGE = Path(__file__).resolve().parents[1] / "localization"
 # The pipeline's mechanics on synthetic frames, where a lumen count changes exactly when the scope
 # crosses a branching point: the localizer as first written (no track confirmation, two frames of
-# evidence switch). The defaults, tuned on the simulator's sequences, hold longer (tested below).
+# evidence switch, every frame one unit of evidence). The defaults, tuned on the simulator's sequences,
+# hold longer and weigh frames by motion (tested below).
 FAST = {"min_hits": 1, "filter_params": {"p_forward": 0.1, "p_backward": 0.1, "miss_strong": 0.2, "miss_weak": 0.5,
-                                         "miss_backward": 0.2}}
+                                         "miss_backward": 0.2, "expansion_unit": None}}
 
 
 def changes(estimates) -> list[tuple[int, str]]:
@@ -95,12 +96,13 @@ def test_frame_size_is_fixed_within_a_stream_and_free_after_reset():
     assert e.node == "TRA" and len(e.tracks) == 2 and all(t.id in (0, 1) for t in e.tracks)
 
 
-def carina_frames(n: int, one: range) -> list[np.ndarray]:
-    """Advancing (1% zoom a frame) towards the carina; only the left lumen in the frames of ``one``."""
+def carina_frames(n: int, one: range, zoom: float = 1.014) -> list[np.ndarray]:
+    """Advancing towards the carina (``zoom`` a frame: 1.4 %, the simulator's at 6 mm/s); only the left
+    lumen in the frames of ``one``."""
     frames = []
     for k in range(n):
         frame, _ = synthetic_frame(lumens=CARINA[:1] if k in one else CARINA, seed=3, noise_seed=k)
-        frames.append(warp(frame, 1.01**k))
+        frames.append(warp(frame, zoom**k))
     return frames
 
 
@@ -115,6 +117,16 @@ def test_defaults_hold_through_a_short_dropout_and_follow_a_lasting_entry():
     bt.reset()
     nodes = [bt.update(f).node for f in carina_frames(70, range(30, 70))]
     assert nodes[-1] == "LMB" and 30 + 12 < nodes.index("LMB") <= 30 + 30
+
+
+def test_a_slower_insertion_needs_more_frames_for_the_same_entry():
+    # Half the zoom per frame (half the speed): the entry takes about twice the frames, the same distance.
+    entered = {}
+    for zoom in (1.014, 1.007):
+        bt = BronchoTop(use_switch_verification=False)
+        nodes = [bt.update(f).node for f in carina_frames(110, range(30, 110), zoom)]
+        entered[zoom] = nodes.index("LMB") - 30
+    assert 1.6 < entered[1.007] / entered[1.014] < 2.4, entered
 
 
 def test_reset_returns_to_the_trachea(walk):

@@ -64,6 +64,17 @@ def test_pairs_are_one_vs_several_lumens_or_same_count_at_the_same_node(tmp_path
             assert (seq.counts[i] > 1) == (seq.counts[j] > 1) and seq.nodes[i] == seq.nodes[j]
 
 
+def test_node_pairs_straddle_a_location_change_or_stay_at_one_node(tmp_path):
+    seq = load_sequence(write_sequence(tmp_path / "seq", per_block=4))
+    pairs = make_pairs(seq, range(len(seq.frames)), window=6, rng=np.random.default_rng(0), pairing="node")
+    assert {y for *_, y in pairs} == {0.0, 1.0}
+    assert all(abs(i - j) <= 6 and (seq.nodes[i] != seq.nodes[j]) == (y == 1.0) for i, j, y in pairs)
+    # LMB with one lumen against LMB with two is "same" here (one node), "different" by count.
+    assert any(y == 0.0 and seq.counts[i] != seq.counts[j] for i, j, y in pairs)
+    with pytest.raises(ValueError, match="pairing"):
+        make_pairs(seq, range(4), window=6, rng=np.random.default_rng(0), pairing="lumens")
+
+
 def test_threshold_maximises_balanced_accuracy():
     scores = np.array([0.1, 0.2, 0.3, 0.6, 0.7, 0.9])
     targets = np.array([0, 0, 0, 1, 1, 1], dtype=np.float32)

@@ -20,7 +20,7 @@ import numpy as np
 
 from localization.association import associate
 from localization.detection import LumenDetector, to_gray
-from localization.flow import FlowEstimator, MotionSensor
+from localization.flow import DEAD_BAND, FlowEstimator, MotionSensor
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
 from localization.types import Direction, Estimate, Track
@@ -71,7 +71,7 @@ class TrackedLocalizer:
         iou_threshold: float = 0.3,
         max_lost: int = 5,
         small_size: int = 64,
-        dead_band: float = 0.004,
+        dead_band: float = DEAD_BAND,
     ) -> None:
         self.rule = rule
         self.tree = rule.tree
