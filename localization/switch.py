@@ -7,16 +7,26 @@ forward switch (into a child) the last frame with at least two active lumens, be
 the threshold the switch is accepted at once. Otherwise the probability update is put on hold for
 ``n_f`` frames (the estimate keeps the previous belief, and the filter does not update); on the
 ``n_f``-th frame after I_change the switch is accepted if the number of active lumens is the same as in
-I_change, and rejected otherwise (the previous belief and location are kept). ``n_f = 15`` (0.5 s at
-30 fps; the paper used 10) and the recount rule below were chosen on the simulator's training
-sequences with ``python -m localization.tuning --data data/sim/train --stage switch``: mean accuracy
-0.841 against 0.830 without module D, where the paper's ``n_f = 10`` with the exact recount gave 0.801
-(it rejected real switches whose orifice count had flickered). Re-run after module B learnt the
-segmental orifices (:mod:`localization.association`), the same grid puts every point of module D below
-BT on the training sequences (0.921 without D; best 0.914, ``n_f=5, threshold=0.5``): with fewer wrong
-labels there are fewer wrong switches to reject, and every held switch is a correct one delayed. The
-defaults were kept (on the test sequences BT+D 92.5 %, BT 92.5 %; the tuned point gives the same); what
-module D should verify once module B is this good is open.
+I_change, and rejected otherwise (the previous belief and location are kept). ``n_f = 10`` as in the
+paper, the recount rule below, and the threshold were chosen on training sequences with
+``python -m localization.tuning --data data/sim/train --stage switch``.
+
+History, because module D is the weakest part of the pipeline. With the paper's training pairs (one
+lumen against several) the network told the two apart at a balanced accuracy of 0.62 on held-out frames
+and the validation threshold (0.905) accepted almost nothing at once: once module B had learnt the
+segmental orifices and module C weighed evidence by motion, every grid point of module D lay below BT
+(0.930 without D on the training sequences), each held switch being a correct one delayed by ``n_f``
+frames. What module D is asked is whether the location changed, so the network now learns exactly that
+(:mod:`localization.train_siamese`, ``pairing="node"``: pairs straddling a location change against pairs
+at one node), from the two benchmark training sequences and eight more on training anatomies
+(``assets/datasets/switch_train.yaml``). Its held-out balanced accuracy is no better (0.62), but with the
+threshold at 0.5, the decision point of a classifier trained with cross-entropy on balanced classes,
+it accepts most real switches at once: on the training sequences BT+D 0.937 against BT 0.930 at
+thresholds 0.3-0.5 alike (0.926 at the validation choice 0.659), ``n_f`` 5 and 10 tying at 0.937, and
+on the eight extra training sequences 0.846 (n_f = 5), 0.844 (10), 0.843 (15) against 0.846 without D;
+with nothing on training data to choose between them, the paper's ``n_f = 10`` is kept. The previous
+network (count pairs, its own threshold 0.905, ``n_f = 15``) gave BT+D 93.6 % on the test sequences
+against BT 94.8 %.
 
 Choices where the paper is vague, and why:
 
@@ -46,11 +56,10 @@ Choices where the paper is vague, and why:
   one or two torch threads alike, so the verifier leaves torch's thread settings as they are.
 * **Weights** come from ``localization/weights/siamese.pt`` (written by
   :mod:`localization.train_siamese` from the simulator's training sequences, threshold included:
-  ``python -m localization.train_siamese --data data/sim/train/* --out localization/weights/siamese.pt``,
-  30 s on one core, 190 kB; threshold 0.905, balanced accuracy 0.62 on the held-out tails of the two
-  sequences, the deep airways where one lumen and several are hard to tell apart, so in practice most
-  held switches are decided by the recount). Without that file the verifier needs weights passed
-  explicitly or ``untrained=True`` (random weights, for tests); none are made up.
+  ``python -m localization.train_siamese --data data/sim/train/* data/sim/switch/* --threshold 0.5
+  --out localization/weights/siamese.pt``, about a minute on one core, 190 kB). Without that file the
+  verifier needs weights passed explicitly or ``untrained=True`` (random weights, for tests); none are
+  made up.
 """
 
 from __future__ import annotations
@@ -159,7 +168,7 @@ class SwitchVerifier:
         *,
         untrained: bool = False,
         threshold: float | None = None,
-        n_f: int = 15,
+        n_f: int = 10,
         recount: str = "class",
     ) -> None:
         if untrained and weights is not None:

@@ -2,20 +2,30 @@
 
     python -m localization.train_siamese --data DIR [DIR ...] --out localization/weights/siamese.pt
 
+The shipped weights: ``--data data/sim/train/* data/sim/switch/* --threshold 0.5`` (the benchmark's two
+training sequences and ``assets/datasets/switch_train.yaml``'s eight, all on training anatomies).
+
 A sequence directory holds ``frames/000000.png ...`` (RGB), ``labels.csv`` (columns ``frame,node``) and
 ``lumens.json`` (``{"frames": [{"frame": 0, "lumens": [{"node": "RMB", "box": [x0, y0, x1, y1]}, ...]}]}``,
 the ground-truth lumens of each frame).
 
-Pairs, after the paper ("trained to compute similarity between frames with one and more than one
-lumen"): a *different* pair is two frames of one sequence, one with exactly one ground-truth lumen and
-one with more; a *same* pair is two frames with the same count class (one, or more than one) at the same
-node. Frames without a lumen are not used. Both frames of a pair lie within ``window`` frames of each
-other, because the verifier compares I_change with a recent I_last, and the hard cases are the nearby
-ones. Each usable frame anchors one pair of each kind when it has a partner, so the classes are balanced.
+Pairs (``--pairing``). What module D asks is whether the location changed between I_last and I_change,
+so by default (``node``) a *different* pair is two frames of one sequence at two nodes (it straddles a
+location change) and a *same* pair two frames at one node, whatever their lumen counts. The paper's
+pairs (``count``: "trained to compute similarity between frames with one and more than one lumen") are
+one frame with exactly one ground-truth lumen against one with more, and *same* two frames of one count
+class (one, or more than one) at one node; on our frames they taught the network the lumen count, which
+the recount already knows, and the verifier held nearly every real switch (see
+:mod:`localization.switch`). Frames without a lumen are not used. Both frames of a pair lie within
+``window`` frames of each other, because the verifier compares I_change with a recent I_last, and the
+hard cases are the nearby ones. Each usable frame anchors one pair of each kind when it has a partner,
+so the classes are balanced.
 
 Validation: the last ``val_fraction`` of every sequence is held out as one block (pairs never straddle
 it), so that near-identical neighbouring frames do not leak from training into validation. The
-threshold is the one maximising balanced accuracy on the validation pairs.
+threshold is the one maximising balanced accuracy on the validation pairs, unless ``--threshold`` gives
+one (the shipped checkpoint stores 0.5, chosen by the localizer's accuracy on the training sequences,
+see :mod:`localization.switch`).
 
 Training augments each image of a pair independently with a random multiple of 90 degrees and a flip:
 roll of the scope must not count as a change of scene. Torch's global random state is left as it was.
@@ -170,6 +180,12 @@ class TrainResult:
     metrics: dict[str, float]
 
 
+def balanced_accuracy(scores: np.ndarray, targets: np.ndarray, threshold: float) -> float:
+    """Mean of the recalls of "different" (score above ``threshold``) and "same" pairs."""
+    pos, neg = targets > 0.5, targets <= 0.5
+    return float(((scores[pos] > threshold).mean() + (scores[neg] <= threshold).mean()) / 2.0)
+
+
 def choose_threshold(scores: np.ndarray, targets: np.ndarray) -> tuple[float, float]:
     """The threshold on "different" scores with the best balanced accuracy, and that accuracy.
 
@@ -180,8 +196,7 @@ def choose_threshold(scores: np.ndarray, targets: np.ndarray) -> tuple[float, fl
         raise ValueError("choosing a threshold needs validation pairs of both classes")
     values = np.unique(scores)
     candidates = np.concatenate([[0.0], (values[:-1] + values[1:]) / 2.0, [1.0]])
-    pos, neg = targets > 0.5, targets <= 0.5
-    acc = np.array([((scores[pos] > c).mean() + (scores[neg] <= c).mean()) / 2.0 for c in candidates])
+    acc = np.array([balanced_accuracy(scores, targets, c) for c in candidates])
     best = np.flatnonzero(acc == acc.max())
     return float(candidates[best[len(best) // 2]]), float(acc.max())
 
@@ -275,13 +290,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64, help="pairs per optimiser step")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     parser.add_argument("--window", type=int, default=30, help="largest frame distance within a pair")
-    parser.add_argument("--pairing", choices=PAIRINGS, default="count",
-                        help="what a 'different' pair is: one lumen against several (count, the paper's) or "
-                        "two nodes (node)")
+    parser.add_argument("--pairing", choices=PAIRINGS, default="node",
+                        help="what a 'different' pair is: two nodes (node) or one lumen against several (count, "
+                        "the paper's)")
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="store this threshold instead of the one with the best balanced accuracy on the "
+                        "validation pairs (both are reported)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="held-out tail of each sequence")
     parser.add_argument("--seed", type=int, default=0, help="seed for pairing, initialisation and shuffling")
     parser.add_argument("--threads", type=int, default=1, help="torch threads while training")
     args = parser.parse_args(argv)
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
+        print(f"error: --threshold must be in [0, 1], got {args.threshold}", file=sys.stderr)
+        return 2
 
     from tqdm import tqdm
 
@@ -310,8 +331,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     finally:
         bar.close()
-    save_checkpoint(args.out, result.net, result.threshold, result.metrics)
-    print(f"wrote {args.out}: threshold {result.threshold:.3f}, validation balanced accuracy "
+    threshold = result.threshold if args.threshold is None else args.threshold
+    metrics = dict(result.metrics, val_best_threshold=result.threshold)
+    if args.threshold is not None:
+        metrics["val_balanced_accuracy_at_threshold"] = balanced_accuracy(
+            evaluate(result.net, val_set), val_set.targets, threshold)
+    save_checkpoint(args.out, result.net, threshold, metrics)
+    print(f"wrote {args.out}: threshold {threshold:.3f} (best on validation {result.threshold:.3f}), validation balanced accuracy "
           f"{result.metrics['val_balanced_accuracy']:.3f}", file=sys.stderr)
     return 0
 

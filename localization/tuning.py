@@ -25,7 +25,9 @@ were chosen: detection, defaults precision 0.849 / recall 0.899 (best min(P, R) 
 ``min_hits=3, p_forward=0.005, miss_strong=0.8, miss_weak=0.9, grandchild_strong=True``, accuracy
 0.954 / 0.706, mean 0.830 (0.640 for the first version's values); switch, ``n_f=15``, the
 checkpoint's threshold, ``recount="class"``: 0.936 / 0.747, mean 0.841 against 0.830 without module D.
-About 6 minutes in all on one core.
+About 6 minutes in all on one core. Since then module B, module C's motion weighting and module D's
+network changed; the switch stage now prints 0.930 without module D and 0.937 for ``n_f`` 5 and 10
+with the shipped network's threshold (0.5), the defaults being ``n_f=10, recount="class"``.
 """
 
 from __future__ import annotations
