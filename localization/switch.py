@@ -26,7 +26,7 @@ thresholds 0.3-0.5 alike (0.926 at the validation choice 0.659), ``n_f`` 5 and 1
 on the eight extra training sequences 0.846 (n_f = 5), 0.844 (10), 0.843 (15) against 0.846 without D;
 with nothing on training data to choose between them, the paper's ``n_f = 10`` is kept. The previous
 network (count pairs, its own threshold 0.905, ``n_f = 15``) gave BT+D 93.6 % on the test sequences
-against BT 94.8 %.
+against BT 94.8 %; this one 95.1 % (95.6 against BT 95.4 since module C's retraction rule).
 
 Choices where the paper is vague, and why:
 

@@ -173,8 +173,17 @@ def test_backward_one_to_two_lumens_retracts_to_the_parent(tree):
     f.reset("LMB")
     for _ in range(10):
         assert step(f, obs([None]), BWD) == "LMB"
-    nodes = [step(f, obs(["TriLUL", "LLB6"], rise_age=k), BWD) for k in range(4)]
+    # Retracting into TRA's branching point: LMB's far end (still labelled TriLUL) and RMB, unlabelled.
+    nodes = [step(f, obs(["TriLUL", None], rise_age=k), BWD) for k in range(4)]
     assert nodes[0] == "LMB" and nodes[-1] == "TRA"
+
+
+def test_two_of_the_nodes_own_orifices_while_backward_are_not_a_retraction(tree):
+    # Bending towards a side-wall orifice pulls the tip back: a second own orifice coming into view.
+    f = TopologicalFilter(tree)
+    f.reset("LMB")
+    for k in range(10):
+        assert step(f, obs(["TriLUL", "LLB6"], rise_age=k), BWD) == "LMB"
 
 
 def test_one_to_two_lumens_while_advancing_is_a_branching_point_not_a_retraction(tree):

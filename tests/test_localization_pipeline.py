@@ -44,9 +44,16 @@ def test_walks_down_two_levels_and_back_up(walk):
     labels = sorted((t.box.x0, t.label) for t in down[5].tracks)
     assert [lab for _, lab in labels] == ["LMB", "RMB"]
     assert sorted(t.label for t in down[25].tracks if t.active) == ["LLB6", "TriLUL"]
-    # Played backwards the same frames are a retraction: TriLUL -> LMB -> TRA, one level per rise.
-    up = [bt.update(f) for f in walk[::-1]]
-    assert changes(up) == [(0, "TriLUL"), (11, "LMB"), (31, "TRA")]
+    # Played backwards the second level's frames are not a retraction: the two lumens that come back
+    # into view are labelled as two of TriLUL's own orifices, i.e. TriLUL's own branching point.
+    up = [bt.update(f) for f in walk[:19:-1]]
+    assert changes(up) == [(0, "TriLUL")]
+    # The first level's, from LMB, are: LMB -> TRA, where RMB (no orifice of LMB) comes back beside LMB.
+    bt.reset()
+    for f in walk[:20]:
+        bt.update(f)
+    up = [bt.update(f) for f in walk[19::-1]]
+    assert changes(up) == [(0, "LMB"), (11, "TRA")]
     for e in down + up:
         assert e.probabilities.shape == (15,) and abs(e.probabilities.sum() - 1.0) < 1e-9
 
