@@ -120,6 +120,7 @@ def entered_child(tree: AirwayTree, node: str, labels: Iterable[str | None]) -> 
     return found.pop() if len(found) == 1 else None
 
 
+@lru_cache(maxsize=None)
 def orifices(tree: AirwayTree, node: str) -> tuple[str, ...]:
     """The branches that open at ``node``'s branching point and show as lumens looking down ``node``:
     its model children and its segmental branches but the side openings (see MAX_SEGMENTAL_ANGLE_DEG)."""

@@ -251,13 +251,12 @@ class TopologicalFilter:
                     label in orifices(self.tree, entered) for label in obs.active_labels)
                 return entered, self.miss_strong if obs.n_lost > 0 or deeper else self.miss_weak
         parent = self.tree.parent(here)
-        own = orifices(self.tree, here)
         if (
             direction is Direction.BACKWARD
             and parent is not None
             and obs.rise_age is not None
             and obs.rise_age < self.rise_window
-            and not all(label in own for label in obs.active_labels)
+            and not set(obs.active_labels) <= set(orifices(self.tree, here))
         ):
             return parent, self.miss_backward
         return here, self.miss_strong

@@ -2,8 +2,8 @@
 # anatomies only (21-26 are the policies' training anatomies as well; the localizer's test anatomies
 # 11-14 and the navigation evaluation anatomies 101-110 are not used):
 #   python -m envs.record --set assets/datasets/switch_train.yaml --out data/sim
-# writes data/sim/switch/<name>/. The two benchmark training sequences (bronchotop_sim.yaml) hold 13
-# location switches between them, too few pairs across a switch to train on; these add 28 more, at
+# writes data/sim/switch/<name>/. The two benchmark training sequences (bronchotop_sim.yaml) hold 12
+# location switches between them, too few pairs across a switch to train on; these add 41 more, at
 # every level of the tree, forward and forward-backward.
 sequences:
   - {name: switch01_a23_LB9+10_fwd,   split: switch, anatomy: 23, target: LB9+10, profile: forward,          seed: 21}
