@@ -1,8 +1,9 @@
 """Evaluate a navigation policy on unseen anatomies: ``python -m agents.evaluate --policy scripted``.
 
 Runs the policy from the upper trachea to every target (the 14 non-root nodes by default) in each
-evaluation anatomy (procedural seeds 101-110 by default; the PPO training anatomies
-``agents.train.DEFAULT_ANATOMIES`` are refused so that the numbers measure generalization) and prints a
+evaluation anatomy (procedural seeds 101-110 by default; with ``--policy ppo`` the PPO training anatomies
+``agents.train.DEFAULT_ANATOMIES`` are refused so that the numbers measure generalization; the scripted
+policy's constants were chosen on anatomies 101-106, so 21-26 are the unseen ones for it) and prints a
 table per target plus an overall line: success rate, steps to reach, SPL (success weighted by shortest
 path over path taken: the airway distance from the start to the target's entry over the tip's path length),
 mean and max wall force, and localization accuracy along the way (fraction of frames whose estimated node
@@ -181,7 +182,7 @@ def _parser() -> argparse.ArgumentParser:
     add_policy_arguments(p)
     p.add_argument("--anatomies", default=f"{EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]}",
                    help="evaluation anatomies: seeds or imported names, comma-separated, A-B for a span of seeds; "
-                        f"default {EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]} (PPO training anatomies are refused)")
+                        f"default {EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]} (with --policy ppo, PPO training anatomies are refused)")
     p.add_argument("--targets", default="all", help="comma-separated targets, or 'all' (the 14 non-root nodes, default)")
     p.add_argument("--max-steps", type=int, default=1800, help="step limit per episode (30 steps = 1 s), default 1800")
     p.add_argument("--seed", type=int, default=0, help="episode seed, the same for every episode, default 0")
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     except (UnknownNodeError, UnknownAnatomyError) as exc:
         return fail(str(exc))
     seen = [a for a in anatomies if a in DEFAULT_ANATOMIES]
-    if seen:
+    if seen and args.policy == "ppo":
         return fail(f"anatomies {', '.join(map(str, seen))} are PPO training anatomies (agents.train.DEFAULT_ANATOMIES = "
                     f"{', '.join(map(str, DEFAULT_ANATOMIES))}); evaluate on unseen ones, e.g. the default "
                     f"{EVAL_ANATOMIES[0]}-{EVAL_ANATOMIES[-1]}")

@@ -38,8 +38,17 @@ needs a few frames of a rising lumen count to move its estimate back up, and a f
 the parent's branching point before it does.
 
 The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
-anatomies, so the scripted policy's numbers are not held-out in the strict sense; it has no learned
-parameters, and the PPO training anatomies 21-26 were never used for it).
+anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
+learned parameters, and the PPO training anatomies 21-26 were never used for it). Held out, on 21-26
+(``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches 65.5 % of the 14
+targets against 91.4 % on 101-110: the right side fails most (TriRUL and RB4+5 1 of 6, RB9+10 2,
+RLL7 and TriRLL 3), where the localizer misses the entry into BI (the right upper lobe's orifice is
+never in view, and BI's branching point is then labelled as RMB's) or reads one while the scope,
+bent towards the unseen orifice, is still in RMB. Tried and not kept (on 101-110 unless said):
+searching for a lost wanted lumen where it was last seen relative to the others (above or below
+as well as left or right), bending there while backing off slowly (90.0 %) or holding the insertion
+(88.6 %), or creeping on as now (22 against 21 of the 42 episodes to the seven hardest targets on
+21-26); ``min_advance`` 0.2 (85.0 %). Each fixed the episode it was written for and broke others.
 """
 
 from __future__ import annotations

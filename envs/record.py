@@ -19,7 +19,14 @@ goes down to the target, as in real sequences; ``inspect`` adds a pause, rolls, 
 the target. Each ends one second past its arrival in the target. Writing is atomic: frames go to a
 temporary folder that is renamed to ``DIR`` only when the sequence is complete, so an interrupted
 recording leaves nothing behind.
-``--set FILE`` records every sequence listed in a set file (see ``assets/datasets/bronchotop_sim.yaml``).
+``--policy NAME`` records closed-loop motion instead: the navigation policy (``scripted`` or ``ppo``, which
+steer by the BronchoTop localizer's estimate) drives from the upper trachea until the target is reached,
+or ``--max-frames``; the frames are those the localizer saw, and an episode that fails is kept (``meta.json``:
+``"reached": false``, ``"profile": "policy:NAME"``), since what the localizer gets wrong under a policy's
+motion (bending in place, backing off blind, retreats) is what such data is for. A profile's motion is
+smooth and planned; a policy's is not, and the localizer's accuracy on it differs (see the README).
+``--set FILE`` records every sequence listed in a set file (see ``assets/datasets/bronchotop_sim.yaml``; an
+entry names a ``profile`` or a ``policy``).
 ``--breathing MM`` makes the airway breathe (:mod:`envs.breathing`; recorded in ``meta.json``).
 ``--appearance LEVEL`` randomizes how the frames look (:mod:`envs.appearance`; with ``--set``, for every
 sequence); the motion, labels and node sequence stay those of ``none``, and the lumen boxes go through the
@@ -39,6 +46,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
+from agents.policies import POLICIES, make_policy
 from envs.anatomy.registry import anatomy_arg, parse_anatomy
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import BreathingConfig, breathing_arg
@@ -58,6 +66,7 @@ class SequenceSpec:
     split: str = ""
     appearance: AppearanceConfig = AppearanceConfig()
     breathing: float | BreathingConfig = 0.0
+    policy: str | None = None  # a navigation policy (agents.policies) drives in closed loop instead of the profile
 
 
 def detour_for(tree, target: str) -> str | None:
@@ -70,9 +79,51 @@ def detour_for(tree, target: str) -> str | None:
     return None
 
 
+class _ProfileDriver:
+    """The oracle along a motion profile: observations are the frames; done when the profile is."""
+
+    def __init__(self, env, profile: MotionProfile) -> None:
+        self.env = env
+        self.detour = detour_for(env.tree, env.target) if profile.uses_detour else None
+        self.runner = ProfileRunner(env, profile, env.target, self.detour)
+
+    def reset(self, seed: int) -> tuple[object, dict]:
+        return self.env.reset(seed=seed, options={"target": self.runner.first_target()})
+
+    def frame(self, obs: object) -> object:
+        return obs
+
+    def act(self, obs: object, info: dict) -> object | None:
+        return self.runner.act(info)
+
+
+class _PolicyDriver:
+    """A navigation policy in closed loop through the localizer (the topological observation); done once
+    the target is reached. The frames are the ones the localizer saw."""
+
+    def __init__(self, env, name: str, seed: int) -> None:
+        self.env = env
+        self.policy = make_policy(name, env, seed=seed)
+
+    def reset(self, seed: int) -> tuple[object, dict]:
+        self.policy.reset()
+        return self.env.reset(seed=seed)
+
+    def frame(self, obs: object) -> object:
+        return self.env.render()
+
+    def act(self, obs: object, info: dict) -> object | None:
+        return None if info["success"] else self.policy.act(obs)
+
+
 def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, image_size: int = 256,
                     progress: Callable[[int, str], None] | None = None) -> dict:
-    """Record one sequence into ``out`` (created atomically); returns its metadata."""
+    """Record one sequence into ``out`` (created atomically); returns its metadata.
+
+    With a motion profile, a profile not completed within ``max_frames`` raises RuntimeError; with a
+    policy (``spec.policy``), the episode is recorded up to ``max_frames`` whether or not it reached the
+    target (``meta["reached"]`` says), since the failures are what closed-loop data is for.
+    """
     import cv2
     import mujoco
 
@@ -80,35 +131,37 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
     from envs.bronchoscopy_env import FRAME_RATE, BronchoscopyEnv
     from envs.groundtruth import LumenOracle
 
-    profile = spec.profile if isinstance(spec.profile, MotionProfile) else load_profile(spec.profile)
-    env = BronchoscopyEnv(spec.target, anatomy=spec.anatomy, observation="image", image_size=image_size, appearance=spec.appearance,
-                          breathing=spec.breathing)
-    detour = detour_for(env.tree, env.target) if profile.uses_detour else None
-    runner = ProfileRunner(env, profile, env.target, detour)
+    profile = None if spec.policy else spec.profile if isinstance(spec.profile, MotionProfile) else load_profile(spec.profile)
+    env = BronchoscopyEnv(spec.target, anatomy=spec.anatomy, observation="topological" if spec.policy else "image",
+                          image_size=image_size, appearance=spec.appearance, breathing=spec.breathing,
+                          render_mode="rgb_array" if spec.policy else None)
+    driver = _PolicyDriver(env, spec.policy, spec.seed) if spec.policy else _ProfileDriver(env, profile)
     lumen_oracle = LumenOracle(env.model, env.anatomy, env.camera, env.layout.branch_geoms, warp=env.appearance.warp)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     try:
         (tmp / "frames").mkdir()
-        frame, info = env.reset(seed=spec.seed, options={"target": runner.first_target()})
+        obs, info = driver.reset(spec.seed)
         labels: list[tuple[int, str]] = []
         lumens: list[dict] = []
         i = 0
         while i < max_frames:
+            frame = driver.frame(obs)
             cv2.imwrite(str(tmp / "frames" / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             labels.append((i, info["node"]))
             lumens.append({"frame": i, "lumens": [lu.to_json() for lu in lumen_oracle.lumens(env.data)]})
             if progress:
                 progress(i, info["node"])
             i += 1
-            action = runner.act(info)
+            action = driver.act(obs, info)
             if action is None:
                 break
-            frame, _, _, _, info = env.step(action)
+            obs, _, _, _, info = env.step(action)
         else:
-            raise RuntimeError(f"profile {profile.name} not completed within {max_frames} frames: {spec.target} not reached "
-                               f"(anatomy {spec.anatomy})")
+            if not spec.policy:
+                raise RuntimeError(f"profile {profile.name} not completed within {max_frames} frames: {spec.target} not reached "
+                                   f"(anatomy {spec.anatomy})")
         with open(tmp / "labels.csv", "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["frame", "node"])
@@ -120,9 +173,11 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
             "split": spec.split,
             "anatomy": spec.anatomy,
             "target": env.target,
-            "profile": profile.name,
-            "profile_content": profile.to_json(),
-            "detour": detour,
+            "profile": f"policy:{spec.policy}" if spec.policy else profile.name,
+            "profile_content": None if spec.policy else profile.to_json(),
+            "detour": None if spec.policy else driver.detour,
+            "policy": spec.policy,
+            "reached": bool(info["success"]),
             "appearance": env.appearance.to_json(),
             "breathing": asdict(BreathingConfig.of(spec.breathing)),
             "seed": spec.seed,
@@ -153,11 +208,16 @@ def load_set(path: Path) -> list[SequenceSpec]:
     raw = yaml.safe_load(path.read_text())
     specs = []
     for k, entry in enumerate(raw.get("sequences", [])):
-        missing = [f for f in ("name", "split", "anatomy", "target", "profile", "seed") if f not in entry]
+        missing = [f for f in ("name", "split", "anatomy", "target", "seed") if f not in entry]
+        if ("profile" in entry) == ("policy" in entry):
+            missing.append("exactly one of profile and policy")
         if missing:
             raise ValueError(f"{path}: sequence {k} lacks {', '.join(missing)}")
-        specs.append(SequenceSpec(parse_anatomy(entry["anatomy"]), str(entry["target"]), str(entry["profile"]), int(entry["seed"]),
-                                  str(entry["name"]), str(entry["split"])))
+        policy = entry.get("policy")
+        if policy is not None and policy not in POLICIES:
+            raise ValueError(f"{path}: sequence {k}: unknown policy {policy!r}; valid policies: {', '.join(POLICIES)}")
+        specs.append(SequenceSpec(parse_anatomy(entry["anatomy"]), str(entry["target"]), str(entry.get("profile", "")), int(entry["seed"]),
+                                  str(entry["name"]), str(entry["split"]), policy=policy))
     return specs
 
 
@@ -166,8 +226,12 @@ def main(argv: list[str] | None = None) -> int:
                                 epilog="Example: python -m envs.record --anatomy 3 --target LB4+5 --profile forward-backward --out data/lb45")
     p.add_argument("--anatomy", type=anatomy_arg, default=0, help="anatomy: procedural seed (0 = nominal) or an imported airway's name, default 0")
     p.add_argument("--target", default="LB4+5", help="target node (tree name or alias), default LB4+5")
-    p.add_argument("--profile", default="forward", metavar="NAME|FILE",
+    p.add_argument("--profile", default=None, metavar="NAME|FILE",
                    help=f"motion profile: built-in ({', '.join(builtin_profiles())}) or a profile file (see assets/profiles/README.md), default forward")
+    p.add_argument("--policy", default=None, choices=POLICIES,
+                   help="instead of a profile, a navigation policy drives in closed loop through the localizer's estimate "
+                        "(scripted, ppo) or ground truth (oracle, random) until the target is reached or --max-frames; "
+                        "a failed episode is recorded too (meta.json: reached)")
     p.add_argument("--seed", type=int, default=0, help="episode seed, default 0")
     p.add_argument("--appearance", type=appearance_arg, default=AppearanceConfig(), metavar="LEVEL", help=APPEARANCE_HELP + " (with --set: for every sequence)")
     p.add_argument("--breathing", type=breathing_arg, default=0.0, metavar="MM",
@@ -188,11 +252,15 @@ def main(argv: list[str] | None = None) -> int:
             specs = [replace(s, appearance=args.appearance, breathing=args.breathing) for s in load_set(args.set)]
             jobs = [(s, args.out / s.split / s.name) for s in specs]
         else:
-            specs = [SequenceSpec(args.anatomy, args.target, args.profile, args.seed, appearance=args.appearance, breathing=args.breathing)]
+            if args.policy is not None and args.profile is not None:
+                raise ValueError("give --profile or --policy, not both")
+            specs = [SequenceSpec(args.anatomy, args.target, args.profile or "forward", args.seed, appearance=args.appearance,
+                                  breathing=args.breathing, policy=args.policy)]
             jobs = [(specs[0], args.out)]
         for s, _ in jobs:
             tree.resolve_target(s.target)
-            load_profile(s.profile, tree)
+            if s.policy is None:
+                load_profile(s.profile, tree)
     except (UnknownNodeError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -38,8 +38,8 @@ def test_oracle_evaluation_prints_a_table_and_writes_json(tmp_path) -> None:
     assert other.returncode == 2 and "--seed" in other.stderr
 
 
-def test_training_anatomy_is_refused(tmp_path) -> None:
-    out = _evaluate("--anatomies", "101,21", "--json", str(tmp_path / "e.json"))
+def test_training_anatomy_is_refused_for_ppo(tmp_path) -> None:
+    out = _evaluate("--policy", "ppo", "--anatomies", "101,21", "--json", str(tmp_path / "e.json"))
     assert out.returncode == 2
     assert "21" in out.stderr and out.stderr.strip().count("\n") == 0 and "Traceback" not in out.stderr
     assert not (tmp_path / "e.json").exists()

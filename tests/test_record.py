@@ -74,4 +74,39 @@ def test_bad_arguments_exit_2(tmp_path, capsys) -> None:
     bad_set.write_text("sequences:\n  - {name: a, split: test, anatomy: 1, target: RMB, seed: 0}\n")
     assert main(["--set", str(bad_set), "--out", str(tmp_path / "y")]) == 2
     assert "profile" in capsys.readouterr().err
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    bad_set.write_text("sequences:\n  - {name: a, split: cl, anatomy: 1, target: RMB, policy: greedy, seed: 0}\n")
+    assert main(["--set", str(bad_set), "--out", str(tmp_path / "y")]) == 2
+    assert "greedy" in (err := capsys.readouterr().err) and "scripted" in err
+    assert main(["--policy", "scripted", "--profile", "forward", "--out", str(tmp_path / "z")]) == 2
+    assert "--profile or --policy" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists() and not (tmp_path / "z").exists()
+
+
+def test_policy_recording_keeps_the_frames_the_localizer_saw(tmp_path) -> None:
+    from agents.scripted import ScriptedPolicy
+    from envs.bronchoscopy_env import BronchoscopyEnv
+    from localization.pipeline import BronchoTop
+
+    out = tmp_path / "cl"
+    meta = record_sequence(SequenceSpec(anatomy=0, target="RMB", profile="", seed=0, policy="scripted"), out, max_frames=80)
+    assert meta["policy"] == "scripted" and meta["profile"] == "policy:scripted" and meta["profile_content"] is None
+    assert meta["frames"] == 80 and meta["reached"] is False  # stopped by max_frames, kept all the same
+    env = BronchoscopyEnv("RMB", anatomy=0)
+    policy = ScriptedPolicy(env.tree)
+    obs, _ = env.reset(seed=0)
+    live = [env.estimate.probabilities]
+    for _ in range(79):
+        obs, *_ = env.step(policy.act(obs))
+        live.append(env.estimate.probabilities)
+    env.close()
+    replay = BronchoTop()
+    for k, path in enumerate(sorted((out / "frames").glob("*.png"))):
+        estimate = replay.update(cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
+        np.testing.assert_allclose(estimate.probabilities, live[k], atol=1e-9)
+
+
+def test_policy_recording_ends_at_the_target(tmp_path) -> None:
+    meta = record_sequence(SequenceSpec(anatomy=0, target="RMB", profile="", seed=0, policy="scripted"), tmp_path / "cl")
+    rows = list(csv.DictReader(open(tmp_path / "cl" / "labels.csv")))
+    assert meta["reached"] is True and rows[-1]["node"] == "RMB" and rows[-2]["node"] != "RMB"
+    assert meta["nodes_visited"][0] == "TRA" and len(rows) == meta["frames"]
