@@ -21,7 +21,9 @@ first PPO updates, with a value function that has not been fitted yet, undo the 
 One DAgger round (``--dagger 1``: 84 more episodes driven by the clone, 56 of which reached their
 target, labelled by the scripted policy) brought it down to 18.6 %; not analysed, but the scripted
 policy's action in a state it would not have reached is probably a poor label, since its integral term
-and its search and retreat behaviours depend on its own history.
+and its search and retreat behaviours depend on its own history. Cloning only the demonstrations
+that reached their target (54 of the 84, same episodes) gave 64.3 %: the failed episodes are a third
+of the data, and most of their steps are good driving before the localizer went wrong.
 
 **Previous action.** The scripted policy steers with an integral (tendon force sets curvature), so
 its action depends on its past; the observation holds only the localizer's estimate. The PPO policy
