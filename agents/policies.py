@@ -99,8 +99,16 @@ def observation_for(policy: str) -> str:
     return "topological" if policy in ("scripted", "ppo") else "state"
 
 
+def check_policy(name: str) -> str:
+    """``name`` if it is a registered policy; else ValueError listing the valid ones."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICIES)}")
+    return name
+
+
 def make_policy(name: str, env: BronchoscopyEnv, *, seed: int = 0, ppo_path: Path | None = None) -> Policy:
     """The policy registered under ``name`` for ``env``; an unknown name lists the valid ones."""
+    check_policy(name)
     if name == "scripted":
         from agents.scripted import ScriptedPolicy
 
@@ -109,8 +117,6 @@ def make_policy(name: str, env: BronchoscopyEnv, *, seed: int = 0, ppo_path: Pat
         return PPOPolicy(ppo_path or DEFAULT_PPO)
     if name == "oracle":
         return _Oracle(env)
-    if name == "random":
-        policy = _Random(env)
-        policy.seed(seed)
-        return policy
-    raise ValueError(f"unknown policy {name!r}; valid policies: {', '.join(POLICIES)}")
+    policy = _Random(env)  # the one name left
+    policy.seed(seed)
+    return policy

@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-from agents.policies import POLICIES, make_policy
+from agents.policies import POLICIES, check_policy, make_policy
 from envs.anatomy.registry import anatomy_arg, parse_anatomy
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import BreathingConfig, breathing_arg
@@ -84,11 +84,16 @@ class _ProfileDriver:
 
     def __init__(self, env, profile: MotionProfile) -> None:
         self.env = env
+        self.profile = profile
         self.detour = detour_for(env.tree, env.target) if profile.uses_detour else None
         self.runner = ProfileRunner(env, profile, env.target, self.detour)
 
     def reset(self, seed: int) -> tuple[object, dict]:
         return self.env.reset(seed=seed, options={"target": self.runner.first_target()})
+
+    def describe(self) -> dict:
+        """What drove the scope, for ``meta.json``."""
+        return {"profile": self.profile.name, "profile_content": self.profile.to_json(), "detour": self.detour, "policy": None}
 
     def frame(self, obs: object) -> object:
         return obs
@@ -103,11 +108,16 @@ class _PolicyDriver:
 
     def __init__(self, env, name: str, seed: int) -> None:
         self.env = env
+        self.name = name
         self.policy = make_policy(name, env, seed=seed)
 
     def reset(self, seed: int) -> tuple[object, dict]:
         self.policy.reset()
         return self.env.reset(seed=seed)
+
+    def describe(self) -> dict:
+        """What drove the scope, for ``meta.json``."""
+        return {"profile": f"policy:{self.name}", "profile_content": None, "detour": None, "policy": self.name}
 
     def frame(self, obs: object) -> object:
         return self.env.render()
@@ -173,10 +183,7 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
             "split": spec.split,
             "anatomy": spec.anatomy,
             "target": env.target,
-            "profile": f"policy:{spec.policy}" if spec.policy else profile.name,
-            "profile_content": None if spec.policy else profile.to_json(),
-            "detour": None if spec.policy else driver.detour,
-            "policy": spec.policy,
+            **driver.describe(),
             "reached": bool(info["success"]),
             "appearance": env.appearance.to_json(),
             "breathing": asdict(BreathingConfig.of(spec.breathing)),
@@ -214,8 +221,11 @@ def load_set(path: Path) -> list[SequenceSpec]:
         if missing:
             raise ValueError(f"{path}: sequence {k} lacks {', '.join(missing)}")
         policy = entry.get("policy")
-        if policy is not None and policy not in POLICIES:
-            raise ValueError(f"{path}: sequence {k}: unknown policy {policy!r}; valid policies: {', '.join(POLICIES)}")
+        if policy is not None:
+            try:
+                check_policy(policy)
+            except ValueError as exc:
+                raise ValueError(f"{path}: sequence {k}: {exc}") from None
         specs.append(SequenceSpec(parse_anatomy(entry["anatomy"]), str(entry["target"]), str(entry.get("profile", "")), int(entry["seed"]),
                                   str(entry["name"]), str(entry["split"]), policy=policy))
     return specs
