@@ -40,11 +40,12 @@ the parent's branching point before it does.
 The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
 anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
 learned parameters, and the PPO training anatomies 21-26 were never used for it). Held out, on 21-26
-(``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches 65.5 % of the 14
-targets against 91.4 % on 101-110: the right side fails most (TriRUL and RB4+5 1 of 6, RB9+10 2,
-RLL7 and TriRLL 3), where the localizer misses the entry into BI (the right upper lobe's orifice is
-never in view, and BI's branching point is then labelled as RMB's) or reads one while the scope,
-bent towards the unseen orifice, is still in RMB. Tried and not kept (on 101-110 unless said):
+(``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches 75.0 % of the 14
+targets against 96.4 % on 101-110 (65.5 and 91.4 % before module C read sustained retractions and
+stopped reading a lone lumen at the image edge as an entry, :mod:`localization.bayes`): the right
+side past RMB fails most (RB4+5 1 of 6, RB9+10 2, RLL7 and TriRLL 3), where the localizer misses
+the entry into BI (the right upper lobe's orifice is never in view, and BI's branching point is then
+labelled as RMB's). Tried and not kept (on 101-110 unless said, all before those two changes):
 searching for a lost wanted lumen where it was last seen relative to the others (above or below
 as well as left or right), bending there while backing off slowly (90.0 %) or holding the insertion
 (88.6 %), or creeping on as now (22 against 21 of the 42 episodes to the seven hardest targets on

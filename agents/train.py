@@ -13,10 +13,13 @@ policy (:mod:`agents.scripted`, which reads the same observation) by behaviour c
 of the Gaussian policy's mean onto the scripted actions, and PPO then fine-tunes it from a narrow
 action distribution (``--log-std``) so that its exploration stays near the demonstrated behaviour.
 ``--timesteps 0`` stops after the cloning. The shipped ``agents/weights/ppo.zip`` is that clone
-(``--demos 84 --timesteps 0``, demonstrations recorded through the current localizer): 72.9 % of
-targets on anatomies 101-105 (``python -m agents.evaluate --policy ppo --anatomies 101-105``; the
-clone made with the previous localizer fell to 62.9 % once module C and D changed, so a policy must
-be re-cloned when the localizer changes). An earlier clone reached 14.3 % after 10 000 PPO steps: the
+(``--demos 84 --timesteps 0``): 74.3 % of targets on anatomies 101-105 (``python -m agents.evaluate
+--policy ppo --anatomies 101-105``), 72.9 % before module C's retraction and lone-lumen rules
+(:mod:`localization.bayes`). Its demonstrations were recorded through the localizer before those
+rules; re-cloned through the current one (60 of the 84 demonstrations reached their target, against
+54) it reached 71.4 %, so the shipped clone was kept. An earlier clone had fallen from its first
+figure to 62.9 % when modules C and D changed, so a clone is to be re-measured, and re-made if it
+loses, whenever the localizer changes. An earlier clone reached 14.3 % after 10 000 PPO steps: the
 first PPO updates, with a value function that has not been fitted yet, undo the cloned behaviour.
 One DAgger round (``--dagger 1``: 84 more episodes driven by the clone, 56 of which reached their
 target, labelled by the scripted policy) brought it down to 18.6 %; not analysed, but the scripted

@@ -26,7 +26,20 @@ other node:
   lumens were seen less than M_track frames ago), ``miss_weak`` once they have been dropped (the scope
   pushed on with that lumen alone in view). With ``grandchild_strong`` (the default), grandchild labels
   in view count as strong too: seeing the child's own orifices and not its sibling is only possible from
-  inside the child.
+  inside the child. A *lone* lumen is an entry only while its centre lies within ``entry_offset`` of the
+  view's centre (the larger of its horizontal and vertical offsets, in fractions of the frame's width
+  and height): a scope going into a branch looks down it, whereas a lone labelled lumen at the edge
+  of the view is the tip looking away from it, bent towards an orifice that is out of view. In closed
+  loop (:mod:`agents.scripted`) that was the scope in RMB bent towards the right upper lobe's side-wall
+  orifice, BI's lumen alone at the image edge (offset 0.38) read as the entry into BI; the estimate then
+  ran one level ahead of the truth, and the policy stopped at "TriRUL" in RMB. ``entry_offset = 0.3``
+  (the central 60 % of the frame): the scripted policy on the unseen anatomies 101-110 went from
+  131 to 135 of 140 targets (TriRUL 7 -> 10 of 10), none lost, and on 21-26 from 59 to 63 of 84 (10
+  gained, 6 lost, 5 of them the targets past BI on anatomy 26); BT+D on the closed-loop recordings 70.0
+  -> 70.9 % (0.25: 70.9, 0.35: 70.3); the recorded training, switch and test sequences change by at
+  most 0.1 point on one sequence (their entries are central). 0.3 was the only value run in closed
+  loop, so the 101-110 figure is not a value fitted to those anatomies. ``entry_offset=None``, or an
+  observation without the frame size, gates nothing.
 * backward, two or more active lumens, and the active count rose from one to two or more within the
   last ``rise_window`` frames: the scope has retracted into the parent's branching point. Target =
   parent of S_{t-1}, ``miss_backward``. A rise moves the location once: a committed location change
@@ -41,6 +54,27 @@ other node:
   policy 127 -> 128 of 140 targets. Of the 12 frames it blocks over all 17 recorded sequences, 11
   were right (the truth at or below the estimate). It relies on the sibling not being labelled as an
   orifice of S_{t-1}, which on the synthetic test frames it is (TriLUL -> LMB is then not seen).
+* backward, and the scope has pulled back ``retract_run`` from the deepest point it reached since the
+  location last changed (:attr:`Observation.retraction`: minus the flow's expansion summed, floored at
+  zero, i.e. the log of how much further the wall ahead is than it was from there): it has backed out
+  of the branch. Target = parent of S_{t-1}, ``miss_backward``. The rule above needs the parent's
+  branching point to come into view as a rise from one lumen, and a retraction that shows none (one
+  lumen in view all the way: the branch's own far end receding, the policy backing out of a branch it
+  believes is a wrong turn) never moved the estimate: on the closed-loop recordings
+  (``data/sim/closedloop``, the scripted policy on the training anatomies 21-26) the tip backed out of
+  LMB into the trachea with the estimate at TriLUL (net retraction 11.7 over 1077 frames, the truth
+  leaving LMB at 4.6) and from BI into RMB with the estimate at TriRUL, and the episodes never
+  recovered. Advancing cancels the sum, so the back-and-forth of steering and searching adds nothing;
+  it restarts when the location changes, so each ``retract_run`` moves one level. On those recordings
+  the longest backward stretches that did not leave the branch, with the estimate right, reached
+  0.7. ``retract_run = 1.0``: BT+D on the closed-loop recordings 60.4 % without the rule, 70.0 at 1.0,
+  68.0 at 1.5, 67.7 at 2.0, 64.7 at 3.0; the recorded training, switch and test sequences do not
+  change (none retracts that far). In closed loop (``python -m agents.evaluate --policy scripted``,
+  without the lone-lumen entry gate above) the scripted policy went from 128 to 131 of 140 targets on the unseen
+  anatomies 101-110 at 1.0 (130 at 1.5) and from 55 to 59 of 84 on 21-26 (58 at 1.5). A retreat
+  the policy makes on purpose can now move the estimate too: its 12 mm back-off when stuck reads as
+  more than 1.0 from a branching point near ahead (anatomy 106, LB4+5, lost with 1.0 and kept with
+  1.5). ``retract_run=None`` turns the rule off.
 * otherwise, including frames with no lumen at all and frames with lumens of two children in view (the
   scope is at the branching point): no transition was seen; target = S_{t-1}, ``miss_strong``.
   Treating "no event" as evidence of staying is what keeps the mass that forward motion moves into the
@@ -113,35 +147,54 @@ class Observation:
 
     ``active_labels``: the labels of the active tracks (None for unlabelled ones). ``rise_age``: frames
     since the active count last rose from one to two or more (0 = this frame), None when the count is
-    below two or did not come from one.
+    below two or did not come from one. ``retraction``: how far the scope has pulled back from the
+    deepest point it reached since the location last changed, as the log of how much further the wall
+    ahead now is (the flow's expansion summed, floored at zero; see :class:`LumenCountMemory`).
+    ``active_offsets``: how far each active track's box centre lies from the frame's centre, the larger
+    of the horizontal and vertical offsets in fractions of the frame's width and height (0 at the
+    centre, 0.5 at an edge); None when the frame size was not given.
     """
 
     n_active: int
     n_lost: int
     active_labels: tuple[str | None, ...]
     rise_age: int | None
+    retraction: float = 0.0
+    active_offsets: tuple[float, ...] | None = None
 
 
 class LumenCountMemory:
-    """Turns each frame's tracks into an :class:`Observation`, remembering how the active count changed.
+    """Turns each frame's tracks into an :class:`Observation`, remembering how the active count changed
+    and how far the scope has retracted.
 
     Frames with no active lumen do not break a run (a blurred frame between one and two lumens still
-    counts as a rise from one). A run ends when the count drops below two or :meth:`end_rise` is called.
+    counts as a rise from one). A run ends when the count drops below two or :meth:`end_events` is
+    called. The retraction is the running sum of minus the expansion, floored at zero, so that advancing
+    again cancels it and the pauses and single backward frames of steering add up to nothing; it
+    restarts at :meth:`end_events`.
     """
 
     def __init__(self) -> None:
         self._last_nonzero = 0
         self._rise_age: int | None = None
+        self._retraction = 0.0
 
     def reset(self) -> None:
         self._last_nonzero = 0
         self._rise_age = None
+        self._retraction = 0.0
 
-    def end_rise(self) -> None:
-        """Forget the current rise: it has been used (the location changed because of it)."""
+    def end_events(self) -> None:
+        """Forget the current rise and retraction: the location changed (because of them or not)."""
         self._rise_age = None
+        self._retraction = 0.0
 
-    def observe(self, tracks: Sequence[Track]) -> Observation:
+    def observe(self, tracks: Sequence[Track], expansion: float | None = None,
+                frame_size: tuple[int, int] | None = None) -> Observation:
+        """This frame's observation; ``expansion`` from the flow (None: none), ``frame_size`` the
+        frame's (width, height) in pixels (None: offsets unknown)."""
+        if expansion is not None and np.isfinite(expansion):
+            self._retraction = max(0.0, self._retraction - expansion)
         active = [t for t in tracks if t.active]
         n = len(active)
         if n >= 2:
@@ -158,6 +211,10 @@ class LumenCountMemory:
             n_lost=len(tracks) - n,
             active_labels=tuple(t.label for t in active),
             rise_age=self._rise_age if n >= 2 else None,
+            retraction=self._retraction,
+            active_offsets=None if frame_size is None else tuple(
+                max(abs(t.box.center[0] / frame_size[0] - 0.5), abs(t.box.center[1] / frame_size[1] - 0.5))
+                for t in active),
         )
 
 
@@ -177,6 +234,8 @@ class TopologicalFilter:
         grandchild_strong: bool = True,
         expansion_unit: float | None = 0.014,
         max_weight: float = 3.0,
+        retract_run: float | None = 1.0,
+        entry_offset: float | None = 0.3,
     ) -> None:
         widest = max(len(tree.children(n)) for n in tree.nodes)
         if not 0.0 <= p_forward <= 1.0 / widest:
@@ -188,6 +247,10 @@ class TopologicalFilter:
                 raise ValueError(f"{name} must be in (0, 1], got {value}")
         if rise_window < 1:
             raise ValueError(f"rise_window must be at least 1, got {rise_window}")
+        if entry_offset is not None and not 0.0 <= entry_offset <= 0.5:
+            raise ValueError(f"entry_offset must be in [0, 0.5] or None, got {entry_offset}")
+        if retract_run is not None and not retract_run > 0.0:
+            raise ValueError(f"retract_run must be positive or None, got {retract_run}")
         if expansion_unit is not None and not expansion_unit > 0.0:
             raise ValueError(f"expansion_unit must be positive or None, got {expansion_unit}")
         if not max_weight > 0.0 or max_weight * max(p_forward * widest, p_backward) > 1.0:
@@ -201,6 +264,8 @@ class TopologicalFilter:
         self.grandchild_strong = grandchild_strong
         self.expansion_unit = expansion_unit
         self.max_weight = max_weight
+        self.retract_run = retract_run
+        self.entry_offset = entry_offset
         self._transition = {
             Direction.FORWARD: self._matrix(p_forward, forward=True),
             Direction.BACKWARD: self._matrix(p_backward, forward=False),
@@ -237,14 +302,21 @@ class TopologicalFilter:
         """S_t: the most likely node (the first in tree order on a tie)."""
         return self.tree.nodes[int(np.argmax(self._belief))]
 
-    def observe(self, tracks: Sequence[Track]) -> Observation:
-        """This frame's observation (call once a frame, also while a switch is on hold)."""
-        return self._counts.observe(tracks)
+    def observe(self, tracks: Sequence[Track], expansion: float | None = None,
+                frame_size: tuple[int, int] | None = None) -> Observation:
+        """This frame's observation (call once a frame, also while a switch is on hold); ``expansion``
+        is the frame's flow expansion (:mod:`localization.flow`), None when there is none, and
+        ``frame_size`` the frame's (width, height) in pixels."""
+        return self._counts.observe(tracks, expansion, frame_size)
 
     def target(self, obs: Observation, direction: Direction) -> tuple[str, float]:
         """The node this observation points to, and ``P(Z | k)`` for every other node (the miss)."""
         here = self.node
-        if direction is Direction.FORWARD:
+        looking_away = (
+            self.entry_offset is not None and obs.n_active == 1 and obs.active_offsets is not None
+            and obs.active_offsets[0] > self.entry_offset
+        )
+        if direction is Direction.FORWARD and not looking_away:
             entered = entered_child(self.tree, here, obs.active_labels)
             if entered is not None:
                 deeper = self.grandchild_strong and any(
@@ -257,6 +329,13 @@ class TopologicalFilter:
             and obs.rise_age is not None
             and obs.rise_age < self.rise_window
             and not set(obs.active_labels) <= set(orifices(self.tree, here))
+        ):
+            return parent, self.miss_backward
+        if (
+            direction is Direction.BACKWARD
+            and parent is not None
+            and self.retract_run is not None
+            and obs.retraction >= self.retract_run
         ):
             return parent, self.miss_backward
         return here, self.miss_strong
@@ -294,4 +373,4 @@ class TopologicalFilter:
         before = self.node
         self._belief = b / b.sum()
         if self.node != before:
-            self._counts.end_rise()
+            self._counts.end_events()

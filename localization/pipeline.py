@@ -118,7 +118,7 @@ class BronchoTop:
         t4 = perf_counter()
         direction, expansion = self.motion.direction(small)
         t5 = perf_counter()
-        obs = self.filter.observe(tracks)
+        obs = self.filter.observe(tracks, expansion, (gray.shape[1], gray.shape[0]))
         # Module D's forward reference: a frame showing the branching point of the location the labels
         # were given at (two or more active lumens, not all inside one child of it).
         branching = obs.n_active >= 2 and entered_child(self.tree, self.filter.node, obs.active_labels) is None

@@ -226,7 +226,8 @@ def test_commit_rejects_invalid_beliefs(tree):
     "kwargs",
     [{"p_forward": 0.6}, {"p_forward": -0.1}, {"p_backward": 1.5}, {"miss_strong": 0.0}, {"miss_weak": 1.2},
      {"miss_backward": 0.0},
-     {"rise_window": 0}, {"expansion_unit": 0.0}, {"max_weight": 0.0}, {"max_weight": 100.0}],
+     {"rise_window": 0}, {"expansion_unit": 0.0}, {"max_weight": 0.0}, {"max_weight": 100.0},
+     {"retract_run": 0.0}, {"entry_offset": 0.6}, {"entry_offset": -0.1}],
 )
 def test_invalid_parameters(tree, kwargs):
     with pytest.raises(ValueError):
@@ -258,3 +259,80 @@ def test_a_rise_moves_the_location_only_once(tree):
     for _ in range(8):  # retracting: LMB's branching point comes into view and stays
         nodes.append(step(f, f.observe([track(0), track(1)]), BWD))
     assert nodes[0] == "TriLUL" and nodes[-1] == "LMB" and "TRA" not in nodes
+
+
+def test_lumen_count_memory_measures_retraction_from_the_deepest_point():
+    m = LumenCountMemory()
+    assert m.observe([track(0)], 0.05).retraction == 0.0  # advancing: nothing to retract from
+    assert m.observe([track(0)], -0.25).retraction == pytest.approx(0.25)
+    assert m.observe([track(0)], None).retraction == pytest.approx(0.25)  # no flow: unchanged
+    assert m.observe([track(0)], 0.1).retraction == pytest.approx(0.15)  # advancing again cancels it
+    assert m.observe([track(0)], 0.5).retraction == 0.0  # floored: a new deepest point
+    m.observe([track(0)], -0.4)
+    m.end_events()
+    assert m.observe([track(0)], 0.0).retraction == 0.0
+
+
+def retract(f: TopologicalFilter, frames: int, expansion: float = -0.05) -> list[str]:
+    """Steady retraction looking down a tube (one unlabelled lumen): the node after each frame."""
+    out = []
+    for _ in range(frames):
+        o = f.observe([track(0)], expansion)
+        f.commit(f.propose(o, BWD, expansion))
+        out.append(f.node)
+    return out
+
+
+def test_sustained_retraction_moves_up_one_level_per_retract_run(tree):
+    f = TopologicalFilter(tree, retract_run=1.5)
+    f.reset("LB1+2")
+    nodes = retract(f, 100)  # 0.05 a frame: 1.5 after 30 frames
+    assert nodes[:29] == ["LB1+2"] * 29
+    first = [i for i, n in enumerate(nodes) if n == "TriLUL"]
+    second = [i for i, n in enumerate(nodes) if n == "LMB"]
+    assert first and second and nodes[-1] in ("LMB", "TRA")
+    assert second[0] - first[0] >= 29  # the next level needs a whole retraction of its own
+
+
+def test_short_retractions_and_their_cancellation_keep_the_location(tree):
+    f = TopologicalFilter(tree, retract_run=1.5)
+    f.reset("LB1+2")
+    for _ in range(20):  # back off 1.0 and advance 1.0 again, over and over
+        assert set(retract(f, 20)) == {"LB1+2"}
+        for _ in range(20):
+            o = f.observe([track(0)], 0.05)
+            f.commit(f.propose(o, FWD, 0.05))
+        assert f.node == "LB1+2"
+    assert "TriLUL" in retract(f, 100)  # a sustained one does move it
+    g = TopologicalFilter(tree, retract_run=None)  # without the rule, only a rise in the count does
+    g.reset("LB1+2")
+    assert set(retract(g, 200)) == {"LB1+2"}
+
+
+def lone(label: str, cx: float, cy: float = 128.0) -> list[Track]:
+    """One active lumen labelled ``label`` (its sibling's track just lost), centred at (cx, cy) px."""
+    return [Track(id=0, box=Box(cx - 20, cy - 20, cx + 20, cy + 20), label=label, active=True, n_lost=0),
+            Track(id=1, box=Box(200, 100, 240, 140), label="TriRUL", active=False, n_lost=1)]
+
+
+@pytest.mark.parametrize("cx, entered", [(128.0, True), (60.0, True), (31.0, False), (225.0, False)])
+def test_a_lone_lumen_is_an_entry_only_near_the_centre_of_the_view(tree, cx, entered):
+    # In RMB, bent towards the right upper lobe: BI's lumen alone at the image edge is not BI entered.
+    f = TopologicalFilter(tree, entry_offset=0.3)
+    f.reset("RMB")
+    for _ in range(60):
+        o = f.observe(lone("BI", cx), 0.02, (256, 256))
+        f.commit(f.propose(o, FWD, 0.02))
+    assert (f.node == "BI") is entered
+
+
+def test_offsets_are_fractions_of_the_frame_and_optional():
+    m = LumenCountMemory()
+    o = m.observe(lone("BI", 31.0, 200.0), None, (256, 400))
+    assert o.active_offsets == (pytest.approx(0.5 - 31 / 256),)
+    assert m.observe(lone("BI", 31.0), None).active_offsets is None
+    f_any = TopologicalFilter(AirwayTree.load(), entry_offset=None)
+    f_any.reset("RMB")
+    for _ in range(60):
+        f_any.commit(f_any.propose(f_any.observe(lone("BI", 31.0), 0.02, (256, 256)), FWD, 0.02))
+    assert f_any.node == "BI"  # without the gate the edge lumen is read as entered

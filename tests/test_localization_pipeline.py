@@ -103,6 +103,12 @@ def test_frame_size_is_fixed_within_a_stream_and_free_after_reset():
     assert e.node == "TRA" and len(e.tracks) == 2 and all(t.id in (0, 1) for t in e.tracks)
 
 
+# The carina frames zoom about the image centre, which carries the left lumen out towards the edge of
+# the view as it is "entered", where a scope steers into it; module C's gate on a lone lumen far from
+# the centre (``entry_offset``, tested in test_localization_bayes) is therefore off for the timing tests.
+UNGATED = {"entry_offset": None}
+
+
 def carina_frames(n: int, one: range, zoom: float = 1.014) -> list[np.ndarray]:
     """Advancing towards the carina (``zoom`` a frame: 1.4 %, the simulator's at 6 mm/s); only the left
     lumen in the frames of ``one``."""
@@ -117,7 +123,8 @@ def test_defaults_hold_through_a_short_dropout_and_follow_a_lasting_entry():
     # Ten frames with the right lumen missed (a detection dropout, as on the simulator's frames far
     # from a branching point): the tuned defaults stay in TRA, the fast filter follows the dropout.
     dropout = carina_frames(70, range(30, 40))
-    bt, fast = BronchoTop(use_switch_verification=False), BronchoTop(use_switch_verification=False, **FAST)
+    bt = BronchoTop(use_switch_verification=False, filter_params=UNGATED)
+    fast = BronchoTop(use_switch_verification=False, **FAST)
     assert {bt.update(f).node for f in dropout} == {"TRA"}
     assert "LMB" in {fast.update(f).node for f in dropout}
     # The right lumen gone for good: the defaults enter LMB too, some 15 to 30 frames later.
@@ -130,7 +137,7 @@ def test_a_slower_insertion_needs_more_frames_for_the_same_entry():
     # Half the zoom per frame (half the speed): the entry takes about twice the frames, the same distance.
     entered = {}
     for zoom in (1.014, 1.007):
-        bt = BronchoTop(use_switch_verification=False)
+        bt = BronchoTop(use_switch_verification=False, filter_params=UNGATED)
         nodes = [bt.update(f).node for f in carina_frames(110, range(30, 110), zoom)]
         entered[zoom] = nodes.index("LMB") - 30
     assert 1.6 < entered[1.007] / entered[1.014] < 2.4, entered
