@@ -2,8 +2,8 @@
 # topological observation) on the training anatomies 21-26, to the seven targets where it fails most,
 # until the target is reached or 1800 frames (a failed episode is kept: meta.json "reached"):
 #   python -m envs.record --set assets/datasets/closedloop_train.yaml --out data/sim --max-frames 1800
-# writes data/sim/closedloop/<name>/ (50 187 frames, 21 of the 42 episodes reaching their target; about
-# 25 minutes on one core). What they are for: the localizer's errors under a policy's motion (bending in
+# writes data/sim/closedloop/<name>/ (41 411 frames, 29 of the 42 episodes reaching their target, with the
+# current localizer: the episodes change whenever the localizer does; about 25 minutes on one core). What they are for: the localizer's errors under a policy's motion (bending in
 # place at a branching point, backing off blind, retreats), which the planned profiles of
 # bronchotop_sim.yaml do not show; measured with python -m localization.evaluate --data data/sim/closedloop
 # (see the README). Deterministic: the same frames as the episodes of python -m agents.evaluate --policy
