@@ -323,21 +323,15 @@ class TopologicalFilter:
                     label in orifices(self.tree, entered) for label in obs.active_labels)
                 return entered, self.miss_strong if obs.n_lost > 0 or deeper else self.miss_weak
         parent = self.tree.parent(here)
-        if (
-            direction is Direction.BACKWARD
-            and parent is not None
-            and obs.rise_age is not None
-            and obs.rise_age < self.rise_window
-            and not set(obs.active_labels) <= set(orifices(self.tree, here))
-        ):
-            return parent, self.miss_backward
-        if (
-            direction is Direction.BACKWARD
-            and parent is not None
-            and self.retract_run is not None
-            and obs.retraction >= self.retract_run
-        ):
-            return parent, self.miss_backward
+        if direction is Direction.BACKWARD and parent is not None:
+            parent_in_view = (
+                obs.rise_age is not None
+                and obs.rise_age < self.rise_window
+                and not set(obs.active_labels) <= set(orifices(self.tree, here))
+            )
+            backed_out = self.retract_run is not None and obs.retraction >= self.retract_run
+            if parent_in_view or backed_out:
+                return parent, self.miss_backward
         return here, self.miss_strong
 
     def likelihood(self, obs: Observation, direction: Direction) -> np.ndarray:
