@@ -49,7 +49,9 @@ labelled as RMB's). Tried and not kept (on 101-110 unless said, all before those
 searching for a lost wanted lumen where it was last seen relative to the others (above or below
 as well as left or right), bending there while backing off slowly (90.0 %) or holding the insertion
 (88.6 %), or creeping on as now (22 against 21 of the 42 episodes to the seven hardest targets on
-21-26); ``min_advance`` 0.2 (85.0 %). Each fixed the episode it was written for and broke others.
+21-26); ``min_advance`` 0.2 (85.0 %); after them, ``retreat_frames`` 25 so that the stuck back-off
+stays below module C's ``retract_run`` (135 of 140 as with 40, 61 against 63 of 84 on 21-26). Each
+fixed the episode it was written for and broke others.
 """
 
 from __future__ import annotations
