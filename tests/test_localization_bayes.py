@@ -326,12 +326,12 @@ def test_a_lone_lumen_is_an_entry_only_near_the_centre_of_the_view(tree, cx, ent
     assert (f.node == "BI") is entered
 
 
-def test_offsets_are_fractions_of_the_frame_and_optional():
+def test_offsets_are_fractions_of_the_frame_and_optional(tree):
     m = LumenCountMemory()
     o = m.observe(lone("BI", 31.0, 200.0), None, (256, 400))
     assert o.active_offsets == (pytest.approx(0.5 - 31 / 256),)
     assert m.observe(lone("BI", 31.0), None).active_offsets is None
-    f_any = TopologicalFilter(AirwayTree.load(), entry_offset=None)
+    f_any = TopologicalFilter(tree, entry_offset=None)
     f_any.reset("RMB")
     for _ in range(60):
         f_any.commit(f_any.propose(f_any.observe(lone("BI", 31.0), 0.02, (256, 256)), FWD, 0.02))
