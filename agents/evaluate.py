@@ -163,19 +163,6 @@ def format_table(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _parse_list(spec: str, parse: Any) -> list[Any]:
-    """Comma-separated items, each through ``parse``; ``A-B`` spans integer seeds. Duplicates dropped."""
-    out: list[Any] = []
-    for part in (p.strip() for p in spec.split(",")):
-        low, dash, high = part.partition("-")
-        items = range(int(low), int(high) + 1) if dash and low.isdigit() and high.isdigit() else [part] if part else []
-        for item in items:
-            value = parse(item)
-            if value not in out:
-                out.append(value)
-    return out
-
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n\n")[0],
                                 epilog="Example: python -m agents.evaluate --policy oracle --anatomies 101-103 --targets RMB,LB4+5 --workers 2")
@@ -199,7 +186,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from agents.train import DEFAULT_ANATOMIES
-    from envs.anatomy.registry import UnknownAnatomyError, load_anatomy, parse_anatomy
+    from envs.anatomy.registry import UnknownAnatomyError, load_anatomy, parse_anatomies
     from localization.tree import AirwayTree, UnknownNodeError
 
     def fail(message: str) -> int:
@@ -208,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
 
     tree = AirwayTree.load()
     try:
-        targets = list(tree.targets) if args.targets.strip() == "all" else _parse_list(args.targets, tree.resolve_target)
-        anatomies = _parse_list(args.anatomies, parse_anatomy)
+        targets = tree.resolve_targets(args.targets)
+        anatomies = parse_anatomies(args.anatomies)
     except (UnknownNodeError, UnknownAnatomyError) as exc:
         return fail(str(exc))
     seen = [a for a in anatomies if a in DEFAULT_ANATOMIES]

@@ -66,8 +66,9 @@ class _Random:
 class PPOPolicy:
     """A trained stable-baselines3 PPO policy, deterministic (the distribution's mean).
 
-    A policy trained with its previous action in the observation (:class:`agents.train.WithPreviousAction`)
-    gets it here from its own last action.
+    The policy's memory and the label relations it was trained with (:class:`agents.features.PolicyMemory`;
+    a policy trained before some of them were added gets only those it knows) are worked out here, from its
+    own observations and actions, as during training.
     """
 
     def __init__(self, path: Path = DEFAULT_PPO) -> None:
@@ -75,23 +76,27 @@ class PPOPolicy:
             raise FileNotFoundError(f"no PPO policy at {path}; train one with `python -m agents.train --out {path}`")
         from stable_baselines3 import PPO
 
-        from agents.train import WithPreviousAction
+        from agents.features import PolicyMemory
+        from localization.tree import AirwayTree
 
         self.model = PPO.load(path, device="cpu")
-        self._memory = WithPreviousAction.KEY in getattr(self.model.observation_space, "spaces", {})
+        spaces = getattr(self.model.observation_space, "spaces", {})
+        self._keys = tuple(k for k in PolicyMemory.KEYS if k in spaces)
+        self._memory = PolicyMemory(AirwayTree.load(), self.model.action_space, spaces["lumens"].shape[0]) if self._keys else None
         self.reset()
 
     def reset(self) -> None:
-        self._last = np.zeros(self.model.action_space.shape, dtype=np.float32)
+        if self._memory is not None:
+            self._memory.reset()
 
     def act(self, observation: Any) -> np.ndarray:
-        from agents.train import with_previous_action
-
-        if self._memory:
-            observation = with_previous_action(observation, self._last)
+        if self._memory is not None:
+            observation = self._memory.augment(observation, self._keys)
         action, _ = self.model.predict(observation, deterministic=True)
-        self._last = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
-        return self._last
+        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        if self._memory is not None:
+            self._memory.record(action)
+        return action
 
 
 def observation_for(policy: str) -> str:

@@ -39,7 +39,7 @@ the parent's branching point before it does.
 
 The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
 anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
-learned parameters, and the PPO training anatomies 21-26 were never used for it). Held out, on 21-26
+learned parameters, and anatomies 21-26, among the PPO training anatomies, were never used for it). Held out, on 21-26
 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches 75.0 % of the 14
 targets against 96.4 % on 101-110 (65.5 and 91.4 % before module C read sustained retractions and
 stopped reading a lone lumen at the image edge as an entry, :mod:`localization.bayes`): the right
@@ -60,6 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.features import Relation, label_rank, slot_labels, wanted
 from localization.tree import AirwayTree
 
 PRESENT, X0, Y0, X1, Y1, ON_PATH, ACTIVE = range(7)
@@ -144,8 +145,7 @@ class ScriptedPolicy:
                 return self._command(0.0)
         else:
             self._settled = 0
-        path = tree.path(node, target)
-        want = path[1] if len(path) > 1 else target
+        path, want = wanted(tree, node, target)
         if want == tree.parent(node):
             self._integral *= 0.9
             return self._command(-g.retract_speed)
@@ -153,21 +153,18 @@ class ScriptedPolicy:
         present = lumens[:, PRESENT] > 0.5
         active = present & (lumens[:, ACTIVE] > 0.5)
         boxes = lumens[:, X0:Y1 + 1]
-        labels = [tree.branches[int(k) - 1] if k > 0 else None for k in np.asarray(obs["labels"])]
-        # 1: on the path; 2: inside the next node; 3: elsewhere; 0: unlabelled, or a label of the branch
-        # the scope is in (given before the localizer moved its estimate), which says nothing new
-        rank = np.array([0 if lab is None or tree.is_ancestor(lab, want) and lab not in path[1:]
-                         else 1 if lab in path[1:] else 2 if tree.is_ancestor(want, lab) else 3 for lab in labels])
+        labels = slot_labels(tree, obs)
+        rank = np.array([label_rank(tree, lab, path, want) for lab in labels])
         areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
         for pool, speed in ((active, g.speed), (present, g.search_speed)):
-            towards = pool & (rank >= 1) & (rank <= 2)
+            towards = pool & ((rank == Relation.ON_PATH) | (rank == Relation.INSIDE_NEXT))
             if towards.any():
                 best = min(np.flatnonzero(towards), key=lambda i: (rank[i], -areas[i]))
                 return self._steer(self._aim(boxes[best], boxes[active]), speed)
         if not active.any():
             self._integral *= g.straighten
             return self._command(-g.backoff_speed)
-        elsewhere = present & (rank == 3)
+        elsewhere = present & (rank == Relation.ELSEWHERE)
         if elsewhere.any():
             # Look beside the visible lumens while creeping on. Backing off instead would read as a
             # retraction to the localizer, which then moves its estimate up the tree.

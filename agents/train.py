@@ -13,25 +13,46 @@ policy (:mod:`agents.scripted`, which reads the same observation) by behaviour c
 of the Gaussian policy's mean onto the scripted actions, and PPO then fine-tunes it from a narrow
 action distribution (``--log-std``) so that its exploration stays near the demonstrated behaviour.
 ``--timesteps 0`` stops after the cloning. The shipped ``agents/weights/ppo.zip`` is that clone
-(``--demos 84 --timesteps 0``): 74.3 % of targets on anatomies 101-105 (``python -m agents.evaluate
---policy ppo --anatomies 101-105``), 72.9 % before module C's retraction and lone-lumen rules
-(:mod:`localization.bayes`). Its demonstrations were recorded through the localizer before those
-rules; re-cloned through the current one (60 of the 84 demonstrations reached their target, against
-54) it reached 71.4 %, so the shipped clone was kept. An earlier clone had fallen from its first
-figure to 62.9 % when modules C and D changed, so a clone is to be re-measured, and re-made if it
-loses, whenever the localizer changes. An earlier clone reached 14.3 % after 10 000 PPO steps: the
-first PPO updates, with a value function that has not been fitted yet, undo the cloned behaviour.
-One DAgger round (``--dagger 1``: 84 more episodes driven by the clone, 56 of which reached their
-target, labelled by the scripted policy) brought it down to 18.6 %; not analysed, but the scripted
-policy's action in a state it would not have reached is probably a poor label, since its integral term
-and its search and retreat behaviours depend on its own history. Cloning only the demonstrations
-that reached their target (54 of the 84, same episodes) gave 64.3 %: the failed episodes are a third
-of the data, and most of their steps are good driving before the localizer went wrong.
+(``python -m agents.train --demos 420 --timesteps 0``: one scripted episode to each of the 14 targets
+in each of the 30 training anatomies 21-50; 343 of the 420 reached their target): **80.7 %** of the 14
+targets on the evaluation anatomies 101-110 (``python -m agents.evaluate --policy ppo``, SPL 0.68; 80.0 %
+on 101-105, where the previous clone, 84 episodes on 21-26 with the previous action as its only extra
+input, reached 74.3 %).
 
-**Previous action.** The scripted policy steers with an integral (tendon force sets curvature), so
-its action depends on its past; the observation holds only the localizer's estimate. The PPO policy
-therefore also sees its own previous action (``previous_action``, :class:`WithPreviousAction`): the
-policy's memory, not simulator state. :class:`agents.policies.PPOPolicy` supplies it at run time.
+What made the difference is the policy's extra input (:mod:`agents.features`) and more anatomies. On
+demonstrations recorded separately for the comparison (280 episodes on anatomies 27-46, validated on the
+56 of 47-50), the action error on the held-out episodes was 0.0023 with the previous action alone and
+0.0012 with the label relations, the frames-at-node count and the heading flags (0.0013 with 256-unit
+layers instead of 64, so the default size stayed; only the second was run in closed loop). The insertion command carries most of the error:
+advancing, settling, retracting and backing off are choices between behaviours, and which one the
+scripted policy makes depends on what the labels mean in the tree and on how long the estimate has
+stayed put, which the network had to guess from 6 x 35 label codes and its last action before.
+
+Clones vary a lot with their demonstrations: the clone of those 280 episodes reached 90.7 % on
+101-110 (127 of 140), one of 420 episodes on 21-50 with other episode seeds 88.6 %, the shipped one
+80.7 %, all with the same code and settings. The shipped one is the one the command above makes; the
+others were measured on the evaluation anatomies, so choosing among them there would not be a held-out
+result. Choosing among clones (or averaging an ensemble) on validation anatomies outside 101-110 is the
+next step.
+
+Tried before and not kept (with the previous action as the only extra input, 84 demonstrations on
+21-26): an earlier clone reached 14.3 % after 10 000 PPO steps: the first PPO updates, with a value
+function that has not been fitted yet, undo the cloned behaviour. One DAgger round (``--dagger 1``:
+84 more episodes driven by the clone, 56 of which reached their target, labelled by the scripted
+policy) brought it down to 18.6 %; not analysed, but the scripted policy's action in a state it would
+not have reached is probably a poor label, since its integral term and its search and retreat
+behaviours depend on its own history. Cloning only the demonstrations that reached their target (54
+of the 84) gave 64.3 %: the failed episodes are a third of the data, and most of their steps are good
+driving before the localizer went wrong. A clone is to be re-measured, and re-made if it loses,
+whenever the localizer changes (one fell from its first figure to 62.9 % when modules C and D changed).
+
+**Memory and label relations.** The scripted policy steers with an integral (tendon force sets
+curvature), settles into the target for a while and backs off when the estimate has not moved for
+long, so its action depends on its past; the observation holds only the localizer's estimate of one
+frame. The PPO policy therefore also sees its own previous action and the frames its estimate has
+stayed at one node, and what each lumen label means for the path in the tree (:class:`WithPolicyMemory`,
+:class:`agents.features.PolicyMemory`): worked out from its own observations and the tree model, not
+simulator state. :class:`agents.policies.PPOPolicy` works them out the same way at run time.
 """
 
 from __future__ import annotations
@@ -45,7 +66,7 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-DEFAULT_ANATOMIES = (21, 22, 23, 24, 25, 26)
+DEFAULT_ANATOMIES = tuple(range(21, 51))
 TRAIN_EPISODE_STEPS = 1200
 
 
@@ -64,29 +85,27 @@ class RandomTarget(gym.Wrapper):
         return self.env.reset(seed=seed, options={**(options or {}), "target": target})
 
 
-class WithPreviousAction(gym.Wrapper):
-    """Adds ``previous_action`` (the action of the last step, zeros after reset) to a Dict observation."""
-
-    KEY = "previous_action"
+class WithPolicyMemory(gym.Wrapper):
+    """Adds the learned policy's memory and the tree's reading of the labels (:class:`agents.features.PolicyMemory`)
+    to a topological observation."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
-        assert isinstance(env.observation_space, gym.spaces.Dict), "WithPreviousAction needs a Dict observation"
-        self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, self.KEY: env.action_space})
+        assert isinstance(env.observation_space, gym.spaces.Dict), "WithPolicyMemory needs a Dict observation"
+        from agents.features import PolicyMemory
+
+        self.memory = PolicyMemory(env.unwrapped.tree, env.action_space, env.observation_space["lumens"].shape[0])
+        self.observation_space = gym.spaces.Dict({**env.observation_space.spaces, **self.memory.spaces})
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict]:
         obs, info = self.env.reset(**kwargs)
-        return with_previous_action(obs, np.zeros(self.action_space.shape, dtype=np.float32)), info
+        self.memory.reset()
+        return self.memory.augment(obs), info
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
+        self.memory.record(action)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        clipped = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
-        return with_previous_action(obs, clipped), reward, terminated, truncated, info
-
-
-def with_previous_action(obs: dict, action: np.ndarray) -> dict:
-    """``obs`` with the ``previous_action`` entry (what :class:`WithPreviousAction` adds)."""
-    return {**obs, WithPreviousAction.KEY: np.asarray(action, dtype=np.float32)}
+        return self.memory.augment(obs), reward, terminated, truncated, info
 
 
 def make_env(anatomy: int | str, targets: list[str], observation: str, image_size: int) -> Callable[[], gym.Env]:
@@ -99,7 +118,7 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
         env = BronchoscopyEnv(targets[0], anatomy=anatomy, observation=observation, image_size=image_size)
         env = gym.wrappers.TimeLimit(env, TRAIN_EPISODE_STEPS)
         if isinstance(env.observation_space, gym.spaces.Dict):
-            env = WithPreviousAction(env)
+            env = WithPolicyMemory(env)
         return RandomTarget(gym.wrappers.RecordEpisodeStatistics(env), targets)
 
     return thunk
@@ -113,6 +132,7 @@ def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tup
     import torch
 
     torch.set_num_threads(1)
+    from agents.features import PolicyMemory
     from agents.policies import PPOPolicy
     from agents.scripted import ScriptedPolicy
 
@@ -127,7 +147,7 @@ def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tup
         observations.append(obs)
         actions.append(action)
         if driver is not None:
-            action = driver.act({k: v for k, v in obs.items() if k != WithPreviousAction.KEY})
+            action = driver.act({k: v for k, v in obs.items() if k not in PolicyMemory.KEYS})
         obs, reward, terminated, truncated, _ = env.step(action)
         rewards.append(reward)
         done = terminated or truncated
@@ -272,7 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--timesteps", type=int, default=200_000, help="total environment steps, default 200000")
     p.add_argument("--envs", type=int, default=2, help="parallel environments (processes), default 2")
-    p.add_argument("--anatomies", default=",".join(map(str, DEFAULT_ANATOMIES)), help="training anatomy seeds, comma-separated")
+    p.add_argument("--anatomies", default=f"{DEFAULT_ANATOMIES[0]}-{DEFAULT_ANATOMIES[-1]}",
+                   help=f"training anatomies: seeds or imported names, comma-separated, A-B for a span of seeds; default "
+                        f"{DEFAULT_ANATOMIES[0]}-{DEFAULT_ANATOMIES[-1]}")
     p.add_argument("--targets", default="all", help="comma-separated targets, or 'all' (the 14 non-root nodes)")
     p.add_argument("--observation", default="topological", choices=("topological", "state", "image"), help="observation mode, default topological")
     p.add_argument("--image-size", type=int, default=256, help="camera frame size, default 256")
@@ -288,13 +310,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
-    from envs.anatomy.registry import parse_anatomy
+    from envs.anatomy.registry import parse_anatomies
     from localization.tree import AirwayTree, UnknownNodeError
 
     tree = AirwayTree.load()
     try:
-        targets = list(tree.targets) if args.targets == "all" else [tree.resolve_target(t.strip()) for t in args.targets.split(",")]
-        anatomies = [parse_anatomy(a) for a in args.anatomies.split(",") if a.strip()]
+        targets = tree.resolve_targets(args.targets)
+        anatomies = parse_anatomies(args.anatomies)
     except (UnknownNodeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -190,6 +190,13 @@ class AirwayTree:
             raise UnknownNodeError(f"unknown target {name!r}; valid targets: {', '.join(self.targets)}")
         return node
 
+    def resolve_targets(self, spec: str) -> list[str]:
+        """Targets from a command line: ``all`` (every target) or comma-separated names, each as
+        :meth:`resolve_target`; duplicates dropped, the order kept."""
+        if spec.strip() == "all":
+            return list(self.targets)
+        return list(dict.fromkeys(self.resolve_target(t.strip()) for t in spec.split(",") if t.strip()))
+
     def index(self, node: str) -> int:
         """Position of a model node in :attr:`nodes` (for probability vectors)."""
         return self.nodes.index(node)

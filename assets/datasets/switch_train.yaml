@@ -1,5 +1,5 @@
 # Extra training sequences for module D's siamese network (localization.train_siamese), on training
-# anatomies only (21-26 are the policies' training anatomies as well; the localizer's test anatomies
+# anatomies only (21-26 lie among the PPO policy's training anatomies 21-50; the localizer's test anatomies
 # 11-14 and the navigation evaluation anatomies 101-110 are not used):
 #   python -m envs.record --set assets/datasets/switch_train.yaml --out data/sim
 # writes data/sim/switch/<name>/. The two benchmark training sequences (bronchotop_sim.yaml) hold 12

@@ -61,6 +61,20 @@ def parse_anatomy(spec: int | str) -> int | str:
     return s
 
 
+def parse_anatomies(spec: str) -> list[int | str]:
+    """Comma-separated anatomies, each as :func:`parse_anatomy`; ``A-B`` spans the seeds A to B. Duplicates
+    are dropped, the order kept."""
+    out: list[int | str] = []
+    for part in (p.strip() for p in spec.split(",")):
+        low, dash, high = part.partition("-")
+        items = range(int(low), int(high) + 1) if dash and low.isdigit() and high.isdigit() else [part] if part else []
+        for item in items:
+            value = parse_anatomy(item)
+            if value not in out:
+                out.append(value)
+    return out
+
+
 def anatomy_arg(value: str) -> int | str:
     """``argparse`` type for ``--anatomy``: ``p.add_argument("--anatomy", type=anatomy_arg, default=0)``."""
     try:
