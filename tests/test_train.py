@@ -24,7 +24,7 @@ def test_tiny_ppo_run_trains_saves_and_resumes(tmp_path) -> None:
     assert model.num_timesteps >= 512
     assert list(tmp_path.glob("tb/*")), "no TensorBoard log written"
     obs_keys = set(model.observation_space.spaces)
-    assert {"probabilities", "lumens", "node", "target", "previous_action"} <= obs_keys
+    assert {"probabilities", "lumens", "node", "target", "previous_action", "node_frames", "relations", "heading"} <= obs_keys
     assert np.isfinite(next(iter(model.policy.parameters())).detach().numpy()).all()
 
     from agents.policies import PPOPolicy
