@@ -326,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from tqdm import tqdm
 
-    bar = tqdm(total=args.timesteps, unit="step", file=sys.stderr, dynamic_ncols=True)
+    bar = tqdm(total=args.timesteps, unit="step", file=sys.stderr, dynamic_ncols=True, desc="PPO", disable=args.timesteps == 0)
 
     def progress(n: int) -> None:
         bar.n = min(n, args.timesteps)
