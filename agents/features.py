@@ -37,6 +37,8 @@ import numpy as np
 from localization.tree import AirwayTree
 
 NODE_FRAMES_SCALE = 600.0
+# columns of a row of the topological observation's ``lumens`` (envs.observations.TopologicalObservation)
+PRESENT, X0, Y0, X1, Y1, ON_PATH, ACTIVE = range(7)
 
 
 class Relation(IntEnum):
@@ -107,7 +109,7 @@ class PolicyMemory:
         self._node = node_index
         node, target = tree.nodes[node_index], tree.nodes[int(obs["target"])]
         path, want = wanted(tree, node, target)
-        present = np.asarray(obs["lumens"])[:, 0] > 0.5
+        present = np.asarray(obs["lumens"])[:, PRESENT] > 0.5
         relations = np.zeros(self.spaces["relations"].shape, dtype=np.float32)
         for k, label in enumerate(slot_labels(tree, obs)):
             if present[k]:

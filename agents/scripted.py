@@ -60,10 +60,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.features import Relation, label_rank, slot_labels, wanted
+from agents.features import ACTIVE, PRESENT, X0, Y1, Relation, label_rank, slot_labels, wanted
 from localization.tree import AirwayTree
-
-PRESENT, X0, Y0, X1, Y1, ON_PATH, ACTIVE = range(7)
 
 
 @dataclass
