@@ -100,6 +100,17 @@ class ScriptedPolicy:
         self._retreat = 0
         self._last_node: str | None = None
 
+    def follow(self, executed: np.ndarray, proposed: np.ndarray) -> None:
+        """Another driver took ``executed`` where this policy proposed ``proposed`` (DAgger labelling).
+
+        Tendon force sets curvature, so the bend the scope holds is the bend last commanded. The
+        integral is moved by the difference, so that the next proposals go on from the bend the driver
+        held, not from one the scope never had (left alone, the integral drifts away from the real
+        bend and every later label is off by that drift). Driving itself, the policy never calls this.
+        """
+        shift = np.asarray(executed, dtype=float)[1:3] - np.asarray(proposed, dtype=float)[1:3]
+        self._integral = np.clip(self._integral + shift, -1.0, 1.0)
+
     def _command(self, insertion: float, bend_scale: float = 1.0) -> np.ndarray:
         return np.array([insertion, *np.clip(bend_scale * self._integral, -1, 1), 0.0], dtype=np.float32)
 

@@ -71,7 +71,7 @@ TRAIN_EPISODE_STEPS = 1200
 
 
 class RandomTarget(gym.Wrapper):
-    """Draws the target of every episode from ``targets`` with the episode's own RNG."""
+    """Draws the target of every episode from ``targets`` with the episode's own RNG (unless ``options`` names one)."""
 
     def __init__(self, env: gym.Env, targets: list[str]) -> None:
         super().__init__(env)
@@ -82,7 +82,7 @@ class RandomTarget(gym.Wrapper):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         target = self.targets[int(self._rng.integers(len(self.targets)))]
-        return self.env.reset(seed=seed, options={**(options or {}), "target": target})
+        return self.env.reset(seed=seed, options={"target": target, **(options or {})})
 
 
 class WithPolicyMemory(gym.Wrapper):
@@ -124,10 +124,26 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
     return thunk
 
 
-def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tuple[list[dict], np.ndarray, np.ndarray]:
-    """One episode labelled by the scripted policy: observations (with the previous action), the scripted
+Demonstration = tuple[list[dict], np.ndarray, np.ndarray]
+DemoJob = tuple[int | str, str, int, str, int, str | None]
+_worker_env: dict[str, Any] = {}  # the environment a collection worker keeps while its jobs stay on one anatomy
+
+
+def _episode_env(anatomy: int | str, target: str, observation: str, image_size: int) -> gym.Env:
+    """The worker's environment for ``anatomy``, built once per run of jobs on it: building one and its
+    first reset cost about 3 s, as much as a whole episode; a seeded reset gives the same episode either way."""
+    key = (anatomy, observation, image_size)
+    if _worker_env.get("key") != key:
+        if "env" in _worker_env:
+            _worker_env["env"].close()
+        _worker_env.update(key=key, env=make_env(anatomy, [target], observation, image_size)())
+    return _worker_env["env"]
+
+
+def _demonstration(job: DemoJob) -> Demonstration:
+    """One episode labelled by the scripted policy: observations (with the policy memory), the scripted
     actions, and rewards. The scripted policy drives, or, given a policy file (DAgger), the learner does
-    while the scripted policy only says what it would have done."""
+    while the scripted policy says what it would have done from the state the learner left."""
     anatomy, target, seed, observation, image_size, driver_path = job
     import torch
 
@@ -136,10 +152,10 @@ def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tup
     from agents.policies import PPOPolicy
     from agents.scripted import ScriptedPolicy
 
-    env = make_env(anatomy, [target], observation, image_size)()
+    env = _episode_env(anatomy, target, observation, image_size)
     expert = ScriptedPolicy(env.unwrapped.tree)
     driver = PPOPolicy(Path(driver_path)) if driver_path else None
-    obs, _ = env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed, options={"target": target})
     observations, actions, rewards = [], [], []
     done = False
     while not done:
@@ -147,35 +163,77 @@ def _demonstration(job: tuple[int | str, str, int, str, int, str | None]) -> tup
         observations.append(obs)
         actions.append(action)
         if driver is not None:
-            action = driver.act({k: v for k, v in obs.items() if k not in PolicyMemory.KEYS})
+            executed = driver.act({k: v for k, v in obs.items() if k not in PolicyMemory.KEYS})
+            expert.follow(executed, action)
+            action = executed
         obs, reward, terminated, truncated, _ = env.step(action)
         rewards.append(reward)
         done = terminated or truncated
-    env.close()
     return observations, np.asarray(actions, dtype=np.float32), np.asarray(rewards, dtype=np.float32)
+
+
+def _cache_file(cache: Path, job: DemoJob) -> Path:
+    """Where the episode of ``job`` is kept: named by everything that decides it (the driver by its file's digest)."""
+    import hashlib
+
+    anatomy, target, seed, observation, image_size, driver = job
+    by = hashlib.sha256(Path(driver).read_bytes()).hexdigest()[:12] if driver else "scripted"
+    return cache / f"{anatomy}_{target}_{seed}_{observation}{image_size}_{by}.pkl"
+
+
+def _cached_demonstration(job_and_file: tuple[DemoJob, Path | None]) -> Demonstration:
+    """:func:`_demonstration`, written atomically to its cache file when there is one."""
+    import pickle
+
+    job, file = job_and_file
+    demo = _demonstration(job)
+    if file is not None:
+        tmp = file.with_name(f".{file.name}.tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(demo, f)
+        os.replace(tmp, file)
+    return demo
 
 
 def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: list[str], *, observation: str, image_size: int,
                            workers: int, seed: int, progress: Callable[[int], None] | None = None,
-                           driver: Path | None = None) -> list[tuple[list[dict], np.ndarray, np.ndarray]]:
+                           driver: Path | None = None, cache: Path | None = None) -> list[Demonstration]:
     """``episodes`` episodes labelled by the scripted policy over the training anatomies and targets, in
-    ``workers`` processes, in a fixed order (so that training is reproducible); ``driver`` as in
-    :func:`_demonstration`."""
+    ``workers`` processes, returned in a fixed order (so that training is reproducible); ``driver`` as in
+    :func:`_demonstration`. With ``cache``, each episode is kept there as it finishes and episodes already
+    there are read instead of run (an interrupted collection resumes; delete the folder when the simulator,
+    the localizer or the scripted policy changes, since the file names cannot tell)."""
+    import pickle
     from multiprocessing import get_context
 
     rng = np.random.default_rng(seed)
     jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size,
              str(driver) if driver else None) for i in range(episodes)]
-    out = []
-    with get_context("spawn").Pool(max(1, workers)) as pool:
-        for k, demo in enumerate(pool.imap(_demonstration, jobs)):
-            out.append(demo)
-            if progress:
-                progress(k + 1)
-    return out
+    files = [_cache_file(cache, job) for job in jobs] if cache else [None] * len(jobs)
+    if cache:
+        cache.mkdir(parents=True, exist_ok=True)
+    out: list[Demonstration | None] = [None] * len(jobs)
+    for i, file in enumerate(files):
+        if file is not None and file.is_file():
+            with open(file, "rb") as f:
+                out[i] = pickle.load(f)
+    # run the missing episodes grouped by anatomy, so that a worker keeps its environment from one to the next
+    todo = sorted((i for i in range(len(jobs)) if out[i] is None), key=lambda i: (str(jobs[i][0]), i))
+    done = len(jobs) - len(todo)
+    if progress and done:
+        progress(done)
+    if todo:
+        chunk = -(-len(todo) // len({jobs[i][0] for i in todo}))
+        with get_context("spawn").Pool(max(1, workers)) as pool:
+            for i, demo in zip(todo, pool.imap(_cached_demonstration, [(jobs[i], files[i]) for i in todo], chunksize=chunk)):
+                out[i] = demo
+                done += 1
+                if progress:
+                    progress(done)
+    return out  # type: ignore[return-value]
 
 
-def behaviour_clone(model: Any, demos: list[tuple[list[dict], np.ndarray, np.ndarray]], *, epochs: int = 30, batch_size: int = 256,
+def behaviour_clone(model: Any, demos: list[Demonstration], *, epochs: int = 30, batch_size: int = 256,
                     learning_rate: float = 1e-3, seed: int = 0) -> float:
     """Fit the policy's action mean to the demonstrated actions and its value to their discounted returns.
 
@@ -229,7 +287,7 @@ def latest_checkpoint(folder: Path) -> Path | None:
 def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: list[str], n_envs: int = 2, observation: str = "topological",
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
           progress: Callable[[int], None] | None = None, demos: int = 0, dagger: int = 0, log_std: float = -1.6,
-          learning_rate: float = 1e-4, report: Callable[[str], None] = print) -> Path:
+          learning_rate: float = 1e-4, demo_cache: Path | None = None, report: Callable[[str], None] = print) -> Path:
     """Train (or resume) PPO, warm-started from ``demos`` scripted episodes, and save the policy to
     ``out`` atomically; returns ``out``."""
     from stable_baselines3 import PPO
@@ -243,7 +301,8 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     def collect(what: str, round_seed: int, driver: Path | None = None) -> list:
         with tqdm(total=demos, unit="episode", file=sys.stderr, dynamic_ncols=True, desc=what) as bar:
             got = collect_demonstrations(demos, anatomies, targets, observation=observation, image_size=image_size,
-                                         workers=n_envs, seed=round_seed, progress=lambda k: bar.update(k - bar.n), driver=driver)
+                                         workers=n_envs, seed=round_seed, progress=lambda k: bar.update(k - bar.n), driver=driver,
+                                         cache=demo_cache)
         reached = sum(bool(d[2][-1] >= 10.0) for d in got)
         report(f"{what}: {len(got)} episodes, {sum(len(d[1]) for d in got)} steps, {reached} reached their target")
         return got
@@ -305,6 +364,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demos", type=int, default=0, help="scripted episodes to clone before PPO (warm start), default 0")
     p.add_argument("--dagger", type=int, default=0,
                    help="DAgger rounds after cloning: --demos more episodes each, driven by the clone, labelled by the scripted policy")
+    p.add_argument("--demo-cache", type=Path, default=None,
+                   help="folder keeping each demonstration and DAgger episode as it finishes: a rerun reads them instead of "
+                        "running them again (resumes an interrupted collection; delete it when the simulator, localizer or "
+                        "scripted policy changes)")
     p.add_argument("--log-std", type=float, default=-1.6, help="initial log standard deviation of the actions, default -1.6")
     p.add_argument("--learning-rate", type=float, default=1e-4, help="PPO learning rate, default 1e-4")
     p.add_argument("--seed", type=int, default=0)
@@ -336,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
                 seed=args.seed, progress=progress, demos=args.demos, dagger=args.dagger, log_std=args.log_std, learning_rate=args.learning_rate,
+                demo_cache=args.demo_cache,
                 report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")
