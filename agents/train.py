@@ -278,6 +278,38 @@ def behaviour_clone(model: Any, demos: list[Demonstration], *, epochs: int = 30,
     return loss_value
 
 
+def pack_ensemble(model: Any, members: list[Any]) -> None:
+    """Make ``model``'s policy the average of the ``members``' policies, exactly, as one network.
+
+    ``model`` has the members' architecture with every hidden layer ``len(members)`` times as wide: its
+    first layers stack the members' first layers, deeper hidden layers hold the members' weights on the
+    block diagonal (zeros between members), and the output layers average the members' outputs. Tanh acts
+    element by element, so each block computes its member exactly, and the action mean (and the value) is
+    the mean of the members'. One ordinary stable-baselines3 policy comes out: it loads, runs and can be
+    fine-tuned by PPO like any other.
+    """
+    import torch
+
+    def linears(policy: Any, net: str) -> list[Any]:
+        return [m for m in getattr(policy.mlp_extractor, net) if isinstance(m, torch.nn.Linear)]
+
+    k = len(members)
+    with torch.no_grad():
+        for net in ("policy_net", "value_net"):
+            for depth, layer in enumerate(linears(model.policy, net)):
+                layer.weight.zero_()
+                for i, member in enumerate(members):
+                    src = linears(member.policy, net)[depth]
+                    out, inp = src.weight.shape
+                    cols = slice(None) if depth == 0 else slice(i * inp, (i + 1) * inp)
+                    layer.weight[i * out:(i + 1) * out, cols] = src.weight
+                    layer.bias[i * out:(i + 1) * out] = src.bias
+        for head in ("action_net", "value_net"):
+            getattr(model.policy, head).weight.copy_(torch.cat([getattr(m.policy, head).weight for m in members], dim=1) / k)
+            getattr(model.policy, head).bias.copy_(torch.stack([getattr(m.policy, head).bias for m in members]).mean(0))
+        model.policy.log_std.copy_(torch.stack([m.policy.log_std for m in members]).mean(0))
+
+
 def latest_checkpoint(folder: Path) -> Path | None:
     """The checkpoint with the highest step count in ``folder``, if any."""
     found = sorted(folder.glob("ppo_*_steps.zip"), key=lambda p: int(p.stem.split("_")[-2]))
@@ -287,7 +319,7 @@ def latest_checkpoint(folder: Path) -> Path | None:
 def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: list[str], n_envs: int = 2, observation: str = "topological",
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
           progress: Callable[[int], None] | None = None, demos: int = 0, dagger: int = 0, log_std: float = -1.6,
-          learning_rate: float = 1e-4, demo_cache: Path | None = None, report: Callable[[str], None] = print) -> Path:
+          learning_rate: float = 1e-4, demo_cache: Path | None = None, clones: int = 1, report: Callable[[str], None] = print) -> Path:
     """Train (or resume) PPO, warm-started from ``demos`` scripted episodes, and save the policy to
     ``out`` atomically; returns ``out``."""
     from stable_baselines3 import PPO
@@ -314,21 +346,40 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     policy = "MultiInputPolicy" if isinstance(vec.observation_space, gym.spaces.Dict) else (
         "CnnPolicy" if observation == "image" else "MlpPolicy")
+
+    def new_model(member_seed: int, width: int = 1) -> Any:
+        kwargs: dict[str, Any] = {"log_std_init": log_std}
+        if width > 1:
+            kwargs["net_arch"] = {"pi": [64 * width] * 2, "vf": [64 * width] * 2}  # stable-baselines3's default, times width
+        return PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=learning_rate, gamma=0.99, seed=member_seed, verbose=0,
+                   policy_kwargs=kwargs, tensorboard_log=str(logdir) if logdir else None)
+
+    def clone(data: list[Demonstration], round_seed: int, what: str) -> Any:
+        members = []
+        for k in range(clones):
+            member = new_model(round_seed + k)
+            error = behaviour_clone(member, data, seed=round_seed + k)
+            report(f"{what}{f' (clone {k + 1} of {clones})' if clones > 1 else ''}: mean squared action error {error:.4f} "
+                   f"on {sum(len(d[1]) for d in data)} steps")
+            members.append(member)
+        if clones == 1:
+            return members[0]
+        packed = new_model(round_seed, width=clones)
+        pack_ensemble(packed, members)
+        return packed
+
     if previous is not None:
         model = PPO.load(previous, env=vec, tensorboard_log=str(logdir) if logdir else None)
+    elif not demonstrations:
+        model = new_model(seed)
     else:
-        model = PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=learning_rate, gamma=0.99, seed=seed, verbose=0,
-                    policy_kwargs={"log_std_init": log_std}, tensorboard_log=str(logdir) if logdir else None)
-        if demonstrations:
-            error = behaviour_clone(model, demonstrations, seed=seed)
-            report(f"behaviour cloning: mean squared action error {error:.4f}")
-            model.save(ckpt_dir / "ppo_bc_0_steps.zip")
-            for r in range(1, dagger + 1):
-                # DAgger: the clone drives, the scripted policy labels the states the clone itself reaches
-                demonstrations += collect(f"DAgger round {r}", seed + r, driver=ckpt_dir / f"ppo_bc_{r - 1}_steps.zip")
-                error = behaviour_clone(model, demonstrations, seed=seed + r)
-                report(f"DAgger round {r}: mean squared action error {error:.4f} on {sum(len(d[1]) for d in demonstrations)} steps")
-                model.save(ckpt_dir / f"ppo_bc_{r}_steps.zip")
+        model = clone(demonstrations, seed, "behaviour cloning")
+        model.save(ckpt_dir / "ppo_bc_0_steps.zip")
+        for r in range(1, dagger + 1):
+            # DAgger: the clone drives, the scripted policy labels the states the clone itself reaches
+            demonstrations += collect(f"DAgger round {r}", seed + r, driver=ckpt_dir / f"ppo_bc_{r - 1}_steps.zip")
+            model = clone(demonstrations, seed + r, f"DAgger round {r}")
+            model.save(ckpt_dir / f"ppo_bc_{r}_steps.zip")
 
     class Progress(BaseCallback):
         def _on_step(self) -> bool:
@@ -362,6 +413,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=20_000, help="steps between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint beside --out")
     p.add_argument("--demos", type=int, default=0, help="scripted episodes to clone before PPO (warm start), default 0")
+    p.add_argument("--clones", type=int, default=1,
+                   help="behaviour-clone this many policies (seeds --seed, --seed+1, ...) on the same demonstrations and ship "
+                        "their average as one policy (see pack_ensemble), default 1")
     p.add_argument("--dagger", type=int, default=0,
                    help="DAgger rounds after cloning: --demos more episodes each, driven by the clone, labelled by the scripted policy")
     p.add_argument("--demo-cache", type=Path, default=None,
@@ -383,8 +437,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UnknownNodeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.timesteps < 0 or args.envs < 1 or args.demos < 0 or not anatomies or (args.timesteps == 0 and args.demos == 0):
-        print("error: --timesteps and --demos must be >= 0 (not both 0), --envs >= 1, and --anatomies must name at least one anatomy",
+    if args.timesteps < 0 or args.envs < 1 or args.demos < 0 or args.clones < 1 or not anatomies or (args.timesteps == 0 and args.demos == 0):
+        print("error: --timesteps and --demos must be >= 0 (not both 0), --envs and --clones >= 1, and --anatomies must name at "
+              "least one anatomy",
               file=sys.stderr)
         return 2
     from tqdm import tqdm
@@ -399,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
                 seed=args.seed, progress=progress, demos=args.demos, dagger=args.dagger, log_std=args.log_std, learning_rate=args.learning_rate,
-                demo_cache=args.demo_cache,
+                demo_cache=args.demo_cache, clones=args.clones,
                 report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")

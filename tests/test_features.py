@@ -79,3 +79,22 @@ def test_command_line_lists_of_anatomies_and_targets(tree: AirwayTree) -> None:
     assert tree.resolve_targets("all") == list(tree.targets)
     with pytest.raises(UnknownNodeError, match="valid targets"):
         tree.resolve_targets("RMB,TRA")
+
+
+def test_the_scripted_labeller_goes_on_from_the_bend_another_driver_held(tree: AirwayTree) -> None:
+    from agents.scripted import ScriptedPolicy
+
+    own, labeller = ScriptedPolicy(tree), ScriptedPolicy(tree)
+    obs = observation(tree, "TRA", "LB4+5", ["RMB", "LMB"])  # steering at LMB, off centre
+    first = own.act(obs)
+    assert np.array_equal(labeller.act(obs), first)
+    labeller.follow(first, first)  # what it proposed was done: nothing changes
+    assert np.array_equal(labeller.act(obs), own.act(obs))
+    held = own.act(obs).copy()
+    proposed = labeller.act(obs)
+    driven = proposed.copy()
+    driven[1] += 0.3  # the driver bent further right than proposed
+    labeller.follow(driven, proposed)
+    shift = labeller.act(obs)[1:3] - own.act(obs)[1:3]
+    assert np.allclose(shift, [0.3, 0.0], atol=1e-6), shift
+    assert np.array_equal(held, proposed)

@@ -43,3 +43,46 @@ def test_tiny_ppo_run_trains_saves_and_resumes(tmp_path) -> None:
 def test_bad_target_exits_2(capsys) -> None:
     assert main(["--targets", "XX", "--timesteps", "10"]) == 2
     assert "valid targets" in capsys.readouterr().err
+
+
+def test_demonstrations_are_cached_and_an_environment_kept_for_the_next_episode_repeats_it(tmp_path) -> None:
+    import agents.train as train
+
+    kw = dict(observation="topological", image_size=64, workers=1, seed=3)
+    demos = train.collect_demonstrations(2, [21], ["RMB", "LMB"], cache=tmp_path, **kw)
+    files = sorted(tmp_path.glob("*.pkl"))
+    assert len(files) == 2 and [len(d[1]) for d in demos] == [len(d[0]) for d in demos]
+    stamps = [f.stat().st_mtime_ns for f in files]
+    again = train.collect_demonstrations(2, [21], ["RMB", "LMB"], cache=tmp_path, **kw)
+    assert [f.stat().st_mtime_ns for f in files] == stamps  # read back, not run again
+    assert all(np.array_equal(a[1], b[1]) for a, b in zip(demos, again))
+    # the second episode ran in the worker's environment left from the first; run alone it is the same
+    train._worker_env.clear()
+    rng = np.random.default_rng(3)
+    seeds = [int(rng.integers(2**31)) for _ in range(2)]
+    alone = train._demonstration((21, "LMB", seeds[1], "topological", 64, None))
+    assert np.array_equal(alone[1], demos[1][1]) and np.array_equal(alone[2], demos[1][2])
+
+
+def test_an_ensemble_of_clones_packs_into_one_policy_that_averages_them() -> None:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.train import make_env, pack_ensemble
+
+    vec = DummyVecEnv([make_env(21, ["RMB"], "topological", 64)])
+    members = [PPO("MultiInputPolicy", vec, seed=s, n_steps=64) for s in range(3)]
+    packed = PPO("MultiInputPolicy", vec, seed=9, n_steps=64, policy_kwargs={"net_arch": {"pi": [192, 192], "vf": [192, 192]}})
+    pack_ensemble(packed, members)
+    obs = vec.reset()
+    for _ in range(3):  # a few real observations
+        obs_t, _ = packed.policy.obs_to_tensor(obs)
+        with torch.no_grad():
+            means = [m.policy.get_distribution(obs_t).distribution.mean for m in members]
+            values = [m.policy.predict_values(obs_t) for m in members]
+            assert torch.allclose(packed.policy.get_distribution(obs_t).distribution.mean, torch.stack(means).mean(0), atol=1e-5)
+            assert torch.allclose(packed.policy.predict_values(obs_t), torch.stack(values).mean(0), atol=1e-5)
+            assert not torch.allclose(means[0], means[1])  # the members differ, so the average is not trivially one of them
+        obs, *_ = vec.step(np.array([[0.5, 0.1, 0.0, 0.0]], dtype=np.float32))
+    vec.close()
