@@ -12,39 +12,66 @@ this machine's two cores). With ``--demos N`` the policy is first fitted to N ep
 policy (:mod:`agents.scripted`, which reads the same observation) by behaviour cloning, a regression
 of the Gaussian policy's mean onto the scripted actions, and PPO then fine-tunes it from a narrow
 action distribution (``--log-std``) so that its exploration stays near the demonstrated behaviour.
-``--timesteps 0`` stops after the cloning. The shipped ``agents/weights/ppo.zip`` is that clone
-(``python -m agents.train --demos 420 --timesteps 0``: one scripted episode to each of the 14 targets
-in each of the 30 training anatomies 21-50; 343 of the 420 reached their target): **80.7 %** of the 14
-targets on the evaluation anatomies 101-110 (``python -m agents.evaluate --policy ppo``, SPL 0.68; 80.0 %
-on 101-105, where the previous clone, 84 episodes on 21-26 with the previous action as its only extra
-input, reached 74.3 %).
+``--timesteps 0`` stops after the cloning.
 
-What made the difference is the policy's extra input (:mod:`agents.features`) and more anatomies. On
-demonstrations recorded separately for the comparison (280 episodes on anatomies 27-46, validated on the
-56 of 47-50), the action error on the held-out episodes was 0.0023 with the previous action alone and
-0.0012 with the label relations, the frames-at-node count and the heading flags (0.0013 with 256-unit
-layers instead of 64, so the default size stayed; only the second was run in closed loop). The insertion command carries most of the error:
-advancing, settling, retracting and backing off are choices between behaviours, and which one the
-scripted policy makes depends on what the labels mean in the tree and on how long the estimate has
-stayed put, which the network had to guess from 6 x 35 label codes and its last action before.
+**Ensemble** (``--clones K``): K clones fitted to the same demonstrations from different seeds, packed
+into one policy whose action is their average (:func:`pack_ensemble`; an ordinary stable-baselines3
+policy with K-times wider layers, 1.7 MB for K = 5). The shipped ``agents/weights/ppo.zip`` is
+``python -m agents.train --demos 420 --clones 5 --timesteps 0`` (one scripted episode to each of the 14
+targets in each of the 30 training anatomies 21-50, 343 of which reached their target; 19 min of
+collection and 10 min of cloning on this machine's two cores): **84.3 %** of the 14 targets on the
+evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``), and
+94.3 % (SPL 0.86) on the validation anatomies 51-55 (``--anatomies 51-55``: neither training nor
+evaluation anatomies, used to choose between variants). Its first clone alone, the previously shipped kind
+of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped single clone 80.7 % on 101-110.
 
-Clones vary a lot with their demonstrations: the clone of those 280 episodes reached 90.7 % on
-101-110 (127 of 140), one of 420 episodes on 21-50 with other episode seeds 88.6 %, the shipped one
-80.7 %, all with the same code and settings. The shipped one is the one the command above makes; the
-others were measured on the evaluation anatomies, so choosing among them there would not be a held-out
-result. Choosing among clones (or averaging an ensemble) on validation anatomies outside 101-110 is the
-next step.
+Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
+demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
+clones: the two collections differed by one step in 249 939 (cause not found; 14 episodes run again
+alone matched their collected copies exactly), and 30 epochs of stochastic gradient descent turned
+that into another network. What a clone gets wrong are rare decisions (when to stop settling, when to
+back off, which side to search), and each clone gets a different few wrong; the average of five gets
+fewer. It also drives more smoothly (SPL 0.86 against 0.71 on 51-55; mean wall force 0.005 N against
+0.057; on 101-110 one TriRUL episode on anatomy 102 pushed with up to 9.5 N, the previous clone's maximum
+was 1.5 N). Five clones of 840 episodes (``--demos 840``: each pair twice) reached only 87.1 % on 51-55
+(SPL 0.79), so the 420-episode ensemble was kept; with 70 validation episodes a difference of a few
+episodes is within chance: this does not show that more data hurts, only that it did not help here.
 
-Tried before and not kept (with the previous action as the only extra input, 84 demonstrations on
-21-26): an earlier clone reached 14.3 % after 10 000 PPO steps: the first PPO updates, with a value
-function that has not been fitted yet, undo the cloned behaviour. One DAgger round (``--dagger 1``:
-84 more episodes driven by the clone, 56 of which reached their target, labelled by the scripted
-policy) brought it down to 18.6 %; not analysed, but the scripted policy's action in a state it would
-not have reached is probably a poor label, since its integral term and its search and retreat
-behaviours depend on its own history. Cloning only the demonstrations that reached their target (54
-of the 84) gave 64.3 %: the failed episodes are a third of the data, and most of their steps are good
-driving before the localizer went wrong. A clone is to be re-measured, and re-made if it loses,
-whenever the localizer changes (one fell from its first figure to 62.9 % when modules C and D changed).
+The input: the policy's extra keys (:mod:`agents.features`) and more anatomies made the single clone go
+from 74.3 % (84 episodes on 21-26, its previous action as its only extra input, measured on 101-105) to
+80 %. On demonstrations recorded separately for the comparison (280 episodes on anatomies 27-46,
+validated on the 56 of 47-50), the action error on the held-out episodes was 0.0023 with the previous
+action alone and 0.0012 with the label relations, the frames-at-node count and the heading flags (0.0013
+with 256-unit layers instead of 64, so the default size stayed). The insertion command carries most of
+the error: advancing, settling, retracting and backing off are choices between behaviours, and which one
+the scripted policy makes depends on what the labels mean in the tree and on how long the estimate has
+stayed put.
+
+**Demonstrations** (``--demos N``, job ``i`` on anatomy ``i mod 30``, target ``i div 30 mod 14``, with
+seeds from ``--seed``; ``--demos 840`` repeats the 420 pairs with new seeds) are collected in ``--envs``
+processes, each keeping its environment while its jobs stay on one anatomy (building one and its first
+reset cost about 3 s, as much as an episode; the episode is the same either way). ``--demo-cache DIR``
+keeps every episode as a file as it finishes, so an interrupted collection resumes and a second
+cloning of the same demonstrations (other ``--clones``, say) costs no rendering.
+
+Tried and not kept:
+
+- **DAgger** (``--dagger R``: R more rounds of ``--demos`` episodes driven by the current policy and
+  labelled by the scripted policy, then a fresh fit on all of them). With the current input, one round
+  on top of the 420 demonstrations (the clone drove 354 of 420 episodes to their target, more than the
+  scripted policy's 343) gave 60.0 % on 51-55 against the plain clone's 87.1 %: RB9+10, TriRLL and RLL7
+  failed in every episode with the localizer right 83-100 % of the time. The scripted labeller is told the
+  bend the learner actually held (:meth:`agents.scripted.ScriptedPolicy.follow`), so its integral no
+  longer drifts from the scope's real bend, which was the suspected cause the first time (an earlier
+  clone went from its cloned figure to 18.6 %); its settle, stuck and retreat counters still run on its
+  own proposals, and the retreats it proposes in states the learner put it in are a likely cause. Not analysed further.
+- PPO steps on top of a clone: an earlier clone reached 14.3 % after 10 000 PPO steps (the first PPO
+  updates, with a value function that has not been fitted yet, undo the cloned behaviour).
+- Cloning only the demonstrations that reached their target (54 of 84, earlier input): 64.3 %; most steps
+  of a failed episode are good driving before the localizer went wrong.
+
+A clone is to be re-measured, and re-made if it loses, whenever the localizer changes (one fell from its
+first figure to 62.9 % when modules C and D changed).
 
 **Memory and label relations.** The scripted policy steers with an integral (tendon force sets
 curvature), settles into the target for a while and backs off when the estimate has not moved for

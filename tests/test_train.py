@@ -86,3 +86,25 @@ def test_an_ensemble_of_clones_packs_into_one_policy_that_averages_them() -> Non
             assert not torch.allclose(means[0], means[1])  # the members differ, so the average is not trivially one of them
         obs, *_ = vec.step(np.array([[0.5, 0.1, 0.0, 0.0]], dtype=np.float32))
     vec.close()
+
+
+def test_no_clones_is_refused(capsys) -> None:
+    assert main(["--demos", "1", "--clones", "0", "--timesteps", "0"]) == 2
+    assert "--clones" in capsys.readouterr().err
+
+
+def test_the_shipped_policy_loads_by_default_and_drives() -> None:
+    from agents.policies import make_policy
+    from envs.bronchoscopy_env import BronchoscopyEnv
+
+    env = BronchoscopyEnv("LMB", anatomy=101, image_size=64)
+    policy = make_policy("ppo", env)
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    actions = []
+    for _ in range(10):
+        actions.append(policy.act(obs))
+        assert env.action_space.contains(actions[-1])
+        obs, *_ = env.step(actions[-1])
+    env.close()
+    assert np.mean([a[0] for a in actions]) > 0.1  # it advances from the upper trachea
