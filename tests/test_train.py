@@ -61,6 +61,7 @@ def test_demonstrations_are_cached_and_an_environment_kept_for_the_next_episode_
     rng = np.random.default_rng(3)
     seeds = [int(rng.integers(2**31)) for _ in range(2)]
     alone = train._demonstration((21, "LMB", seeds[1], "topological", 64, None))
+    train._worker_env.pop("env").close()
     assert np.array_equal(alone[1], demos[1][1]) and np.array_equal(alone[2], demos[1][2])
 
 
