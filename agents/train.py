@@ -23,7 +23,10 @@ collection and 10 min of cloning on this machine's two cores): **84.3 %** of the
 evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``), and
 94.3 % (SPL 0.86) on the validation anatomies 51-55 (``--anatomies 51-55``: neither training nor
 evaluation anatomies, used to choose between variants). Its first clone alone, the previously shipped kind
-of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped single clone 80.7 % on 101-110.
+of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped single clone 80.7 % on 101-110 and
+78.6 % on 51-55. The scripted policy it imitates reaches 90.0 % (SPL 0.85) on 51-55, where neither was
+tuned, and 96.4 % on 101-110, where its constants were chosen: the ensemble drives better than its
+teacher on the anatomies that are new to both.
 
 Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
 demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
