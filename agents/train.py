@@ -202,13 +202,11 @@ def _demonstration(job: DemoJob) -> Demonstration:
     return observations, np.asarray(actions, dtype=np.float32), np.asarray(rewards, dtype=np.float32)
 
 
-def _cache_file(cache: Path, job: DemoJob) -> Path:
-    """Where the episode of ``job`` is kept: named by everything that decides it (the driver by its file's digest)."""
-    import hashlib
-
-    anatomy, target, seed, observation, image_size, driver = job
-    by = hashlib.sha256(Path(driver).read_bytes()).hexdigest()[:12] if driver else "scripted"
-    return cache / f"{anatomy}_{target}_{seed}_{observation}{image_size}_{by}.pkl"
+def _cache_file(cache: Path, job: DemoJob, driven_by: str) -> Path:
+    """Where the episode of ``job`` is kept: named by everything that decides it (``driven_by``: ``scripted``, or
+    the digest of the driver's policy file)."""
+    anatomy, target, seed, observation, image_size, _ = job
+    return cache / f"{anatomy}_{target}_{seed}_{observation}{image_size}_{driven_by}.pkl"
 
 
 def _cached_demonstration(job_and_file: tuple[DemoJob, Path | None]) -> Demonstration:
@@ -239,8 +237,12 @@ def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: l
     rng = np.random.default_rng(seed)
     jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size,
              str(driver) if driver else None) for i in range(episodes)]
-    files = [_cache_file(cache, job) for job in jobs] if cache else [None] * len(jobs)
+    files: list[Path | None] = [None] * len(jobs)
     if cache:
+        import hashlib
+
+        driven_by = hashlib.sha256(driver.read_bytes()).hexdigest()[:12] if driver else "scripted"
+        files = [_cache_file(cache, job, driven_by) for job in jobs]
         cache.mkdir(parents=True, exist_ok=True)
     out: list[Demonstration | None] = [None] * len(jobs)
     for i, file in enumerate(files):
@@ -377,10 +379,10 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     policy = "MultiInputPolicy" if isinstance(vec.observation_space, gym.spaces.Dict) else (
         "CnnPolicy" if observation == "image" else "MlpPolicy")
 
-    def new_model(member_seed: int, width: int = 1) -> Any:
+    def new_model(member_seed: int, net_arch: dict[str, list[int]] | None = None) -> Any:
         kwargs: dict[str, Any] = {"log_std_init": log_std}
-        if width > 1:
-            kwargs["net_arch"] = {"pi": [64 * width] * 2, "vf": [64 * width] * 2}  # stable-baselines3's default, times width
+        if net_arch is not None:
+            kwargs["net_arch"] = net_arch
         return PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=learning_rate, gamma=0.99, seed=member_seed, verbose=0,
                    policy_kwargs=kwargs, tensorboard_log=str(logdir) if logdir else None)
 
@@ -394,7 +396,8 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
             members.append(member)
         if clones == 1:
             return members[0]
-        packed = new_model(round_seed, width=clones)
+        wider = {net: [clones * width for width in widths] for net, widths in members[0].policy.net_arch.items()}
+        packed = new_model(round_seed, wider)
         pack_ensemble(packed, members)
         return packed
 
