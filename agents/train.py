@@ -475,6 +475,9 @@ def main(argv: list[str] | None = None) -> int:
               "least one anatomy",
               file=sys.stderr)
         return 2
+    if args.demo_cache is not None and args.demo_cache.exists() and not args.demo_cache.is_dir():
+        print(f"error: --demo-cache must be a folder (it is created if missing), and {args.demo_cache} is a file", file=sys.stderr)
+        return 2
     from tqdm import tqdm
 
     bar = tqdm(total=args.timesteps, unit="step", file=sys.stderr, dynamic_ncols=True, desc="PPO", disable=args.timesteps == 0)

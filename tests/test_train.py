@@ -94,6 +94,14 @@ def test_no_clones_is_refused(capsys) -> None:
     assert "--clones" in capsys.readouterr().err
 
 
+def test_a_demo_cache_that_is_a_file_is_refused(tmp_path, capsys) -> None:
+    not_a_folder = tmp_path / "demos"
+    not_a_folder.write_text("")
+    assert main(["--demos", "1", "--timesteps", "0", "--demo-cache", str(not_a_folder)]) == 2
+    err = capsys.readouterr().err
+    assert "--demo-cache must be a folder" in err and len(err.strip().splitlines()) == 1
+
+
 def test_the_shipped_policy_loads_by_default_and_drives() -> None:
     from agents.policies import make_policy
     from envs.bronchoscopy_env import BronchoscopyEnv
