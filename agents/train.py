@@ -22,7 +22,9 @@ targets in each of the 30 training anatomies 21-50, 343 of which reached their t
 collection and 10 min of cloning on this machine's two cores): **84.3 %** of the 14 targets on the
 evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``), and
 94.3 % (SPL 0.86) on the validation anatomies 51-55 (``--anatomies 51-55``: neither training nor
-evaluation anatomies, used to choose between variants). Its first clone alone, the previously shipped kind
+evaluation anatomies, used to choose between variants) and 87.1 % (SPL 0.77) on 56-60, a second
+validation set first run after it was chosen: 90.7 % (127 of 140, SPL 0.81) on 51-60, where the scripted
+policy reaches 86.4 % (121, SPL 0.78; 90.0 and 82.9 % on the two halves). Its first clone alone, the previously shipped kind
 of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped single clone 80.7 % on 101-110 and
 78.6 % on 51-55. The scripted policy it imitates reaches 90.0 % (SPL 0.85) on 51-55, where neither was
 tuned, and 96.4 % on 101-110, where its constants were chosen: the ensemble drives better than its
@@ -68,6 +70,17 @@ Tried and not kept:
   longer drifts from the scope's real bend, which was the suspected cause the first time (an earlier
   clone went from its cloned figure to 18.6 %); its settle, stuck and retreat counters still run on its
   own proposals, and the retreats it proposes in states the learner put it in are a likely cause. Not analysed further.
+- **Noise injection** (DART, ``--demo-noise 0,0.05``: the 420 jobs once clean and once with correlated noise
+  of 0.05 added to what the scripted policy executes, its clean action kept as the label; 840 episodes,
+  the noisy 420 reached 332 targets against 343): five clones on all 840 reached 87.1 % (122 of 140, SPL
+  0.78) on the validation anatomies 51-60 against the shipped ensemble's 90.7 % (127, SPL 0.81), and
+  averaging those five with the shipped five (ten clones) 86.4 %. Noise pushes the scope off the
+  centre line and back, but the clones' losses were not there: on anatomies 107 and 108 the shipped
+  ensemble followed the scripted action to within 0.02 for hundreds of frames, then advanced at about
+  0.5 where the scripted policy would have crept at 0.28 towards a branching point it was not aligned
+  with (its speed falls with the aim point's offset), and entered the sibling branch.
+- Giving the policy that choice ready-made (the slot of the lumen to head for, and the box around the
+  active lumens, as two more input keys): 85.0 % on 51-60 (119 of 140); the code was not kept.
 - PPO steps on top of a clone: an earlier clone reached 14.3 % after 10 000 PPO steps (the first PPO
   updates, with a value function that has not been fitted yet, undo the cloned behaviour).
 - Cloning only the demonstrations that reached their target (54 of 84, earlier input): 64.3 %; most steps
@@ -155,7 +168,8 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
 
 
 Demonstration = tuple[list[dict], np.ndarray, np.ndarray]
-DemoJob = tuple[int | str, str, int, str, int, str | None]
+DemoJob = tuple[int | str, str, int, str, int, str | None, float]
+NOISE_CORRELATION = 0.9  # per frame: the injected noise lasts about 10 frames (a third of a second), like a clone's drift
 _worker_env: dict[str, Any] = {}  # the environment a collection worker keeps while its jobs stay on one anatomy
 
 
@@ -173,8 +187,16 @@ def _episode_env(anatomy: int | str, target: str, observation: str, image_size: 
 def _demonstration(job: DemoJob) -> Demonstration:
     """One episode labelled by the scripted policy: observations (with the policy memory), the scripted
     actions, and rewards. The scripted policy drives, or, given a policy file (DAgger), the learner does
-    while the scripted policy says what it would have done from the state the learner left."""
-    anatomy, target, seed, observation, image_size, driver_path = job
+    while the scripted policy says what it would have done from the state the learner left.
+
+    With ``noise`` > 0 (DART, Laskey et al. 2017) the scripted policy drives, but each executed action has
+    correlated Gaussian noise added (AR(1) with correlation :data:`NOISE_CORRELATION` per frame and standard
+    deviation ``noise`` on insertion and both bends; roll, which the scripted policy never uses, is left
+    alone) while the label stays the scripted action: the clone sees how the teacher recovers from the
+    off-centre views and stray speeds its own errors lead to. Unlike DAgger, the teacher stays in the
+    loop, so its counters and integral keep describing the episode it is in. The noise comes from the
+    episode's seed, so the episode is reproducible."""
+    anatomy, target, seed, observation, image_size, driver_path, noise = job
     import torch
 
     torch.set_num_threads(1)
@@ -187,6 +209,9 @@ def _demonstration(job: DemoJob) -> Demonstration:
     driver = PPOPolicy(Path(driver_path)) if driver_path else None
     obs, _ = env.reset(seed=seed, options={"target": target})
     observations, actions, rewards = [], [], []
+    rng = np.random.default_rng([seed, 1])
+    perturbation = np.zeros(env.action_space.shape, dtype=np.float32)
+    steered = np.array([1.0, 1.0, 1.0, 0.0], dtype=np.float32)  # insertion, bend x, bend y; not roll
     done = False
     while not done:
         action = expert.act(obs)
@@ -196,6 +221,10 @@ def _demonstration(job: DemoJob) -> Demonstration:
             executed = driver.act({k: v for k, v in obs.items() if k not in PolicyMemory.KEYS})
             expert.follow(executed, action)
             action = executed
+        elif noise > 0:
+            shock = rng.standard_normal(perturbation.shape).astype(np.float32)
+            perturbation = NOISE_CORRELATION * perturbation + np.sqrt(1 - NOISE_CORRELATION**2) * noise * steered * shock
+            action = np.clip(action + perturbation, -1.0, 1.0)
         obs, reward, terminated, truncated, _ = env.step(action)
         rewards.append(reward)
         done = terminated or truncated
@@ -204,9 +233,10 @@ def _demonstration(job: DemoJob) -> Demonstration:
 
 def _cache_file(cache: Path, job: DemoJob, driven_by: str) -> Path:
     """Where the episode of ``job`` is kept: named by everything that decides it (``driven_by``: ``scripted``, or
-    the digest of the driver's policy file)."""
-    anatomy, target, seed, observation, image_size, _ = job
-    return cache / f"{anatomy}_{target}_{seed}_{observation}{image_size}_{driven_by}.pkl"
+    the digest of the driver's policy file) and the injected noise, if any."""
+    anatomy, target, seed, observation, image_size, _, noise = job
+    noisy = f"-noise{noise:g}" if noise > 0 else ""
+    return cache / f"{anatomy}_{target}_{seed}_{observation}{image_size}_{driven_by}{noisy}.pkl"
 
 
 def _cached_demonstration(job_and_file: tuple[DemoJob, Path | None]) -> Demonstration:
@@ -225,10 +255,10 @@ def _cached_demonstration(job_and_file: tuple[DemoJob, Path | None]) -> Demonstr
 
 def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: list[str], *, observation: str, image_size: int,
                            workers: int, seed: int, progress: Callable[[int], None] | None = None,
-                           driver: Path | None = None, cache: Path | None = None) -> list[Demonstration]:
+                           driver: Path | None = None, cache: Path | None = None, noise: float = 0.0) -> list[Demonstration]:
     """``episodes`` episodes labelled by the scripted policy over the training anatomies and targets, in
-    ``workers`` processes, returned in a fixed order (so that training is reproducible); ``driver`` as in
-    :func:`_demonstration`. With ``cache``, each episode is kept there as it finishes and episodes already
+    ``workers`` processes, returned in a fixed order (so that training is reproducible); ``driver`` and
+    ``noise`` as in :func:`_demonstration` (the jobs, anatomies, targets and seeds, do not depend on them). With ``cache``, each episode is kept there as it finishes and episodes already
     there are read instead of run (an interrupted collection resumes; delete the folder when the simulator,
     the localizer or the scripted policy changes, since the file names cannot tell)."""
     import pickle
@@ -236,7 +266,7 @@ def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: l
 
     rng = np.random.default_rng(seed)
     jobs = [(anatomies[i % len(anatomies)], targets[(i // len(anatomies)) % len(targets)], int(rng.integers(2**31)), observation, image_size,
-             str(driver) if driver else None) for i in range(episodes)]
+             str(driver) if driver else None, float(noise)) for i in range(episodes)]
     files: list[Path | None] = [None] * len(jobs)
     if cache:
         import hashlib
@@ -351,9 +381,10 @@ def latest_checkpoint(folder: Path) -> Path | None:
 def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: list[str], n_envs: int = 2, observation: str = "topological",
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
           progress: Callable[[int], None] | None = None, demos: int = 0, dagger: int = 0, log_std: float = -1.6,
-          learning_rate: float = 1e-4, demo_cache: Path | None = None, clones: int = 1, report: Callable[[str], None] = print) -> Path:
-    """Train (or resume) PPO, warm-started from ``demos`` scripted episodes, and save the policy to
-    ``out`` atomically; returns ``out``."""
+          learning_rate: float = 1e-4, demo_cache: Path | None = None, clones: int = 1, demo_noise: tuple[float, ...] = (0.0,),
+          report: Callable[[str], None] = print) -> Path:
+    """Train (or resume) PPO, warm-started from ``demos`` scripted episodes at each noise level of
+    ``demo_noise`` (the same jobs at every level), and save the policy to ``out`` atomically; returns ``out``."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -362,16 +393,17 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     previous = latest_checkpoint(ckpt_dir) if resume else None
     from tqdm import tqdm
 
-    def collect(what: str, round_seed: int, driver: Path | None = None) -> list:
+    def collect(what: str, round_seed: int, driver: Path | None = None, noise: float = 0.0) -> list:
         with tqdm(total=demos, unit="episode", file=sys.stderr, dynamic_ncols=True, desc=what) as bar:
             got = collect_demonstrations(demos, anatomies, targets, observation=observation, image_size=image_size,
                                          workers=n_envs, seed=round_seed, progress=lambda k: bar.update(k - bar.n), driver=driver,
-                                         cache=demo_cache)
+                                         cache=demo_cache, noise=noise)
         reached = sum(bool(d[2][-1] >= 10.0) for d in got)
         report(f"{what}: {len(got)} episodes, {sum(len(d[1]) for d in got)} steps, {reached} reached their target")
         return got
 
-    demonstrations = collect("scripted demonstrations", seed) if demos > 0 and previous is None else []
+    demonstrations = [d for level in demo_noise for d in collect(
+        f"scripted demonstrations{f' (noise {level:g})' if level > 0 else ''}", seed, noise=level)] if demos > 0 and previous is None else []
     factories = [make_env(anatomies[i % len(anatomies)], targets, observation, image_size) for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
     vec.seed(seed)
@@ -449,6 +481,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clones", type=int, default=1,
                    help="behaviour-clone this many policies (seeds --seed, --seed+1, ...) on the same demonstrations and ship "
                         "their average as one policy (see pack_ensemble), default 1")
+    p.add_argument("--demo-noise", default="0",
+                   help="comma-separated noise levels (standard deviation in action units, correlated over ~10 frames) added to the "
+                        "scripted policy's executed actions while its clean actions are the labels (DART); --demos episodes are "
+                        "collected at each level, e.g. 0,0.05 for clean and noisy copies of the same jobs; default 0")
     p.add_argument("--dagger", type=int, default=0,
                    help="DAgger rounds after cloning: --demos more episodes each, driven by the clone, labelled by the scripted policy")
     p.add_argument("--demo-cache", type=Path, default=None,
@@ -475,6 +511,13 @@ def main(argv: list[str] | None = None) -> int:
               "least one anatomy",
               file=sys.stderr)
         return 2
+    try:
+        demo_noise = tuple(float(v) for v in args.demo_noise.split(","))
+        if not all(0.0 <= v < 1.0 for v in demo_noise):
+            raise ValueError
+    except ValueError:
+        print(f"error: --demo-noise must be comma-separated numbers in [0, 1), got {args.demo_noise!r}", file=sys.stderr)
+        return 2
     if args.demo_cache is not None and args.demo_cache.exists() and not args.demo_cache.is_dir():
         print(f"error: --demo-cache must be a folder (it is created if missing), and {args.demo_cache} is a file", file=sys.stderr)
         return 2
@@ -490,7 +533,7 @@ def main(argv: list[str] | None = None) -> int:
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
                 seed=args.seed, progress=progress, demos=args.demos, dagger=args.dagger, log_std=args.log_std, learning_rate=args.learning_rate,
-                demo_cache=args.demo_cache, clones=args.clones,
+                demo_cache=args.demo_cache, clones=args.clones, demo_noise=demo_noise,
                 report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")

@@ -60,9 +60,30 @@ def test_demonstrations_are_cached_and_an_environment_kept_for_the_next_episode_
     train._worker_env.clear()
     rng = np.random.default_rng(3)
     seeds = [int(rng.integers(2**31)) for _ in range(2)]
-    alone = train._demonstration((21, "LMB", seeds[1], "topological", 64, None))
+    alone = train._demonstration((21, "LMB", seeds[1], "topological", 64, None, 0.0))
     train._worker_env.pop("env").close()
     assert np.array_equal(alone[1], demos[1][1]) and np.array_equal(alone[2], demos[1][2])
+
+
+def test_noisy_demonstrations_execute_perturbed_actions_but_keep_the_scripted_labels(tmp_path) -> None:
+    import agents.train as train
+
+    kw = dict(observation="topological", image_size=64, workers=1, seed=5)
+    clean = train.collect_demonstrations(1, [21], ["LMB"], cache=tmp_path, **kw)[0]
+    noisy = train.collect_demonstrations(1, [21], ["LMB"], cache=tmp_path, noise=0.05, **kw)[0]
+    assert len(list(tmp_path.glob("*-noise0.05.pkl"))) == 1 and len(list(tmp_path.glob("*.pkl"))) == 2
+    for demo, perturbed in ((clean, False), (noisy, True)):
+        observations, labels, _ = demo
+        executed = np.stack([o["previous_action"] for o in observations[1:]])  # what the scope was given
+        gap = np.abs(executed - np.clip(labels[:-1], -1, 1))
+        assert (gap[:, :3].max() > 0.01) == perturbed and gap[:, 3].max() == 0.0  # roll is never perturbed
+    again = train.collect_demonstrations(1, [21], ["LMB"], noise=0.05, **kw)[0]  # not cached: run again, in a new worker
+    assert np.array_equal(again[1], noisy[1]) and np.array_equal(again[2], noisy[2])
+
+
+def test_bad_demo_noise_is_refused(capsys) -> None:
+    assert main(["--demos", "1", "--demo-noise", "0,x", "--timesteps", "0"]) == 2
+    assert "--demo-noise" in capsys.readouterr().err
 
 
 def test_an_ensemble_of_clones_packs_into_one_policy_that_averages_them() -> None:
