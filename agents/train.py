@@ -75,10 +75,13 @@ Tried and not kept:
   the noisy 420 reached 332 targets against 343): five clones on all 840 reached 87.1 % (122 of 140, SPL
   0.78) on the validation anatomies 51-60 against the shipped ensemble's 90.7 % (127, SPL 0.81), and
   averaging those five with the shipped five (ten clones) 86.4 %. Noise pushes the scope off the
-  centre line and back, but the clones' losses were not there: on anatomies 107 and 108 the shipped
-  ensemble followed the scripted action to within 0.02 for hundreds of frames, then advanced at about
-  0.5 where the scripted policy would have crept at 0.28 towards a branching point it was not aligned
-  with (its speed falls with the aim point's offset), and entered the sibling branch.
+  centre line and back; the two lost episodes looked at (anatomy 107 to RLL7, 108 to BI, with the
+  scripted policy labelling the ensemble's states) went wrong elsewhere: the ensemble followed the
+  scripted action to within 0.02 for hundreds of frames, then advanced at about 0.5 where the scripted
+  policy would have moved at 0.28 towards a branching point it was not aligned with (its speed falls
+  with the aim point's offset), and entered the sibling branch (TriRUL). Both episodes had also gone
+  differently from the scripted policy's own well before that (in 108 the scope crept 300 frames along
+  the trachea looking for RMB's out-of-view lumen, which the scripted policy's own run never did).
 - Giving the policy that choice ready-made (the slot of the lumen to head for, and the box around the
   active lumens, as two more input keys): 85.0 % on 51-60 (119 of 140); the code was not kept.
 - PPO steps on top of a clone: an earlier clone reached 14.3 % after 10 000 PPO steps (the first PPO
@@ -258,9 +261,10 @@ def collect_demonstrations(episodes: int, anatomies: list[int | str], targets: l
                            driver: Path | None = None, cache: Path | None = None, noise: float = 0.0) -> list[Demonstration]:
     """``episodes`` episodes labelled by the scripted policy over the training anatomies and targets, in
     ``workers`` processes, returned in a fixed order (so that training is reproducible); ``driver`` and
-    ``noise`` as in :func:`_demonstration` (the jobs, anatomies, targets and seeds, do not depend on them). With ``cache``, each episode is kept there as it finishes and episodes already
-    there are read instead of run (an interrupted collection resumes; delete the folder when the simulator,
-    the localizer or the scripted policy changes, since the file names cannot tell)."""
+    ``noise`` as in :func:`_demonstration` (the jobs, anatomies, targets and seeds, do not depend on them).
+    With ``cache``, each episode is kept there as it finishes and episodes already there are read instead
+    of run (an interrupted collection resumes; delete the folder when the simulator, the localizer, the
+    scripted policy or the policy's input keys change, since the file names cannot tell)."""
     import pickle
     from multiprocessing import get_context
 
