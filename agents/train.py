@@ -82,6 +82,8 @@ Tried and not kept:
   with the aim point's offset), and entered the sibling branch (TriRUL). Both episodes had also gone
   differently from the scripted policy's own well before that (in 108 the scope crept 300 frames along
   the trachea looking for RMB's out-of-view lumen, which the scripted policy's own run never did).
+- Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
+  SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - Giving the policy that choice ready-made (the slot of the lumen to head for, and the box around the
   active lumens, as two more input keys): 85.0 % on 51-60 (119 of 140); the code was not kept.
 - PPO steps on top of a clone: an earlier clone reached 14.3 % after 10 000 PPO steps (the first PPO
@@ -192,13 +194,13 @@ def _demonstration(job: DemoJob) -> Demonstration:
     actions, and rewards. The scripted policy drives, or, given a policy file (DAgger), the learner does
     while the scripted policy says what it would have done from the state the learner left.
 
-    With ``noise`` > 0 (DART, Laskey et al. 2017) the scripted policy drives, but each executed action has
-    correlated Gaussian noise added (AR(1) with correlation :data:`NOISE_CORRELATION` per frame and standard
-    deviation ``noise`` on insertion and both bends; roll, which the scripted policy never uses, is left
-    alone) while the label stays the scripted action: the clone sees how the teacher recovers from the
-    off-centre views and stray speeds its own errors lead to. Unlike DAgger, the teacher stays in the
-    loop, so its counters and integral keep describing the episode it is in. The noise comes from the
-    episode's seed, so the episode is reproducible."""
+    With ``noise`` > 0 and no driver (DART, Laskey et al. 2017; DAgger rounds are never noisy) the scripted
+    policy drives, but each executed action has correlated Gaussian noise added (AR(1) with correlation
+    :data:`NOISE_CORRELATION` per frame and standard deviation ``noise`` on insertion and both bends; roll,
+    which the scripted policy never uses, is left alone) while the label stays the scripted action: the
+    clone sees how the teacher recovers from the off-centre views and stray speeds its own errors lead to.
+    Unlike DAgger, the teacher stays in the loop, so its counters and integral keep describing the episode
+    it is in. The noise comes from the episode's seed, so the episode is reproducible."""
     anatomy, target, seed, observation, image_size, driver_path, noise = job
     import torch
 
