@@ -23,12 +23,12 @@ collection and 10 min of cloning on this machine's two cores): **84.3 %** of the
 evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``), and
 94.3 % (SPL 0.86) on the validation anatomies 51-55 (``--anatomies 51-55``: neither training nor
 evaluation anatomies, used to choose between variants) and 87.1 % (SPL 0.77) on 56-60, a second
-validation set first run after it was chosen: 90.7 % (127 of 140, SPL 0.81) on 51-60, where the scripted
-policy reaches 86.4 % (121, SPL 0.78; 90.0 and 82.9 % on the two halves). Its first clone alone, the previously shipped kind
-of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped single clone 80.7 % on 101-110 and
-78.6 % on 51-55. The scripted policy it imitates reaches 90.0 % (SPL 0.85) on 51-55, where neither was
-tuned, and 96.4 % on 101-110, where its constants were chosen: the ensemble drives better than its
-teacher on the anatomies that are new to both.
+validation set first run after it was chosen: 90.7 % (127 of 140, SPL 0.81) on 51-60. Its first clone
+alone, the previously shipped kind of policy, reached 87.1 % (SPL 0.71) on 51-55; the previously shipped
+single clone 80.7 % on 101-110 and 78.6 % on 51-55. The scripted policy it imitates reaches 86.4 % (121
+of 140, SPL 0.78) on 51-60 (90.0 and 82.9 % on the two halves), where neither was tuned, and 96.4 % on
+101-110, where its constants were chosen: the ensemble drives better than its teacher on the anatomies
+that are new to both.
 
 Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
 demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
@@ -175,7 +175,7 @@ def make_env(anatomy: int | str, targets: list[str], observation: str, image_siz
 Demonstration = tuple[list[dict], np.ndarray, np.ndarray]
 DemoJob = tuple[int | str, str, int, str, int, str | None, float]
 NOISE_CORRELATION = 0.9  # per frame: the injected noise lasts about 10 frames (a third of a second), like a clone's drift
-_worker_env: dict[str, Any] = {}  # the environment a collection worker keeps while its jobs stay on one anatomy
+_worker_env: dict[str, Any] = {}  # what a collection worker keeps between jobs: its environment and its DAgger driver
 
 
 def _episode_env(anatomy: int | str, target: str, observation: str, image_size: int) -> gym.Env:
@@ -187,6 +187,18 @@ def _episode_env(anatomy: int | str, target: str, observation: str, image_size: 
             _worker_env["env"].close()
         _worker_env.update(key=key, env=make_env(anatomy, [target], observation, image_size)())
     return _worker_env["env"]
+
+
+def _episode_driver(path: str) -> Any:
+    """The worker's DAgger driver loaded from ``path`` once per collection (a pool lives for one), reset for
+    a new episode: loading the policy file cost about 0.2 s of a 3 s episode."""
+    if _worker_env.get("driver_path") != path:
+        from agents.policies import PPOPolicy
+
+        _worker_env.update(driver_path=path, driver=PPOPolicy(Path(path)))
+    driver = _worker_env["driver"]
+    driver.reset()
+    return driver
 
 
 def _demonstration(job: DemoJob) -> Demonstration:
@@ -206,12 +218,11 @@ def _demonstration(job: DemoJob) -> Demonstration:
 
     torch.set_num_threads(1)
     from agents.features import PolicyMemory
-    from agents.policies import PPOPolicy
     from agents.scripted import ScriptedPolicy
 
     env = _episode_env(anatomy, target, observation, image_size)
     expert = ScriptedPolicy(env.unwrapped.tree)
-    driver = PPOPolicy(Path(driver_path)) if driver_path else None
+    driver = _episode_driver(driver_path) if driver_path else None
     obs, _ = env.reset(seed=seed, options={"target": target})
     observations, actions, rewards = [], [], []
     rng = np.random.default_rng([seed, 1])
@@ -408,8 +419,10 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
         report(f"{what}: {len(got)} episodes, {sum(len(d[1]) for d in got)} steps, {reached} reached their target")
         return got
 
-    demonstrations = [d for level in demo_noise for d in collect(
-        f"scripted demonstrations{f' (noise {level:g})' if level > 0 else ''}", seed, noise=level)] if demos > 0 and previous is None else []
+    demonstrations: list[Demonstration] = []
+    if demos > 0 and previous is None:
+        for level in demo_noise:
+            demonstrations += collect(f"scripted demonstrations{f' (noise {level:g})' if level > 0 else ''}", seed, noise=level)
     factories = [make_env(anatomies[i % len(anatomies)], targets, observation, image_size) for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
     vec.seed(seed)
