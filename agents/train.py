@@ -1,8 +1,8 @@
 """Train a PPO navigation policy: ``python -m agents.train --timesteps 200000 --out agents/weights/ppo.zip``.
 
 PPO from stable-baselines3 on the environment's observation (``topological`` by default: the localizer's
-estimate only), with one environment per process (``--envs``), each on one of the training anatomies and
-drawing a random target at every episode. TensorBoard logs go to ``--logdir``; checkpoints are written
+estimate only), with one environment per process (``--envs``), each visiting its share of the training
+anatomies in turn, one episode each, and drawing a random target at every episode. TensorBoard logs go to ``--logdir``; checkpoints are written
 every ``--checkpoint-every`` steps beside the output, and ``--resume`` continues from the newest one (the
 step count carries on). Train on training anatomies only: the evaluation anatomies must stay unseen.
 
@@ -86,8 +86,17 @@ Tried and not kept:
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - Giving the policy that choice ready-made (the slot of the lumen to head for, and the box around the
   active lumens, as two more input keys): 85.0 % on 51-60 (119 of 140); the code was not kept.
-- PPO steps on top of a clone: an earlier clone reached 14.3 % after 10 000 PPO steps (the first PPO
-  updates, with a value function that has not been fitted yet, undo the cloned behaviour).
+- **PPO fine-tuning of the shipped ensemble** (``--init agents/weights/ppo.zip --critic-warmup 20000
+  --log-std -2.5 --learning-rate 1e-5 --n-steps 1024 --timesteps 120000``, two processes visiting the 30
+  training anatomies in turn; 24 min): the value function alone learned for the first 20 000 steps (the
+  actor held, so that the first advantages come from a fitted critic: an earlier clone without that
+  fell to 14.3 % after 10 000 PPO steps, and the environments then stayed on two anatomies), then PPO
+  ran at about 0.009 approximate KL per update. On 51-60: 69.3 % (97 of 140, SPL 0.51) after 20 000 PPO steps,
+  75.0 % (105 of 140, SPL 0.50) after 100 000, against the shipped 90.7 % (SPL 0.81); the mean wall force
+  went from 0.006 N to 0.055 N. With an action spread of 0.08 that KL is a shift of the action mean of
+  about 0.005 per update and channel, and 50 updates, as a random walk, move it by about 0.035, the
+  clones' own held-out error (0.0012 mean square, above): with about 110 episodes of returns the
+  gradient is mostly noise, and what it moves are the rare precise decisions that cloning got right.
 - Cloning only the demonstrations that reached their target (54 of 84, earlier input): 64.3 %; most steps
   of a failed episode are good driving before the localizer went wrong.
 
@@ -156,18 +165,53 @@ class WithPolicyMemory(gym.Wrapper):
         return self.memory.augment(obs), reward, terminated, truncated, info
 
 
-def make_env(anatomy: int | str, targets: list[str], observation: str, image_size: int) -> Callable[[], gym.Env]:
-    """A factory for one training environment (what vectorized environments want)."""
+class AnatomyRotation(gym.Wrapper):
+    """Moves a training environment on to the next of its ``anatomies`` at every reset after the first.
 
-    def thunk() -> gym.Env:
+    With one environment per process and one anatomy each, PPO would only ever see as many anatomies as
+    there are processes; rebuilding costs about 3 s against the 10-20 s of an episode. The environment of
+    each new anatomy is seeded from this wrapper's RNG (itself seeded by the first seeded reset), so a run
+    stays reproducible.
+    """
+
+    def __init__(self, build: Callable[[int | str], gym.Env], anatomies: list[int | str]) -> None:
+        super().__init__(build(anatomies[0]))
+        self._build = build
+        self._anatomies = anatomies
+        self._index = 0
+        self._started = False
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        if self._started:
+            self.env.close()
+            self._index = (self._index + 1) % len(self._anatomies)
+            self.env = self._build(self._anatomies[self._index])
+            seed = int(self._rng.integers(2**31)) if seed is None else seed
+        self._started = True
+        return self.env.reset(seed=seed, options=options)
+
+
+def make_env(anatomy: int | str | list[int | str], targets: list[str], observation: str, image_size: int) -> Callable[[], gym.Env]:
+    """A factory for one training environment (what vectorized environments want); given a list of
+    anatomies, the environment visits them in turn, one episode each (:class:`AnatomyRotation`)."""
+
+    def build(one: int | str) -> gym.Env:
         import envs  # noqa: F401  (registers the env and selects the GL backend in the worker)
         from envs.bronchoscopy_env import BronchoscopyEnv
 
-        env = BronchoscopyEnv(targets[0], anatomy=anatomy, observation=observation, image_size=image_size)
+        env = BronchoscopyEnv(targets[0], anatomy=one, observation=observation, image_size=image_size)
         env = gym.wrappers.TimeLimit(env, TRAIN_EPISODE_STEPS)
         if isinstance(env.observation_space, gym.spaces.Dict):
             env = WithPolicyMemory(env)
-        return RandomTarget(gym.wrappers.RecordEpisodeStatistics(env), targets)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    def thunk() -> gym.Env:
+        several = isinstance(anatomy, list) and len(anatomy) > 1
+        env = AnatomyRotation(build, anatomy) if several else build(anatomy[0] if isinstance(anatomy, list) else anatomy)
+        return RandomTarget(env, targets)
 
     return thunk
 
@@ -399,9 +443,12 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
           image_size: int = 256, logdir: Path | None = None, checkpoint_every: int = 20000, resume: bool = False, seed: int = 0,
           progress: Callable[[int], None] | None = None, demos: int = 0, dagger: int = 0, log_std: float = -1.6,
           learning_rate: float = 1e-4, demo_cache: Path | None = None, clones: int = 1, demo_noise: tuple[float, ...] = (0.0,),
+          init: Path | None = None, critic_warmup: int = 0, n_steps: int = 256,
           report: Callable[[str], None] = print) -> Path:
     """Train (or resume) PPO, warm-started from ``demos`` scripted episodes at each noise level of
-    ``demo_noise`` (the same jobs at every level), and save the policy to ``out`` atomically; returns ``out``."""
+    ``demo_noise`` (the same jobs at every level) or from the policy file ``init``, and save the policy to
+    ``out`` atomically; returns ``out``. For the first ``critic_warmup`` steps only the value function learns."""
+    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -423,7 +470,9 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     if demos > 0 and previous is None:
         for level in demo_noise:
             demonstrations += collect(f"scripted demonstrations{f' (noise {level:g})' if level > 0 else ''}", seed, noise=level)
-    factories = [make_env(anatomies[i % len(anatomies)], targets, observation, image_size) for i in range(n_envs)]
+    # each process takes every n_envs-th training anatomy in turn (one process per anatomy when there are fewer)
+    factories = [make_env(list(anatomies[i % len(anatomies)::n_envs]), targets, observation, image_size)
+                 for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
     vec.seed(seed)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -434,7 +483,7 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
         kwargs: dict[str, Any] = {"log_std_init": log_std}
         if net_arch is not None:
             kwargs["net_arch"] = net_arch
-        return PPO(policy, vec, n_steps=256, batch_size=128, learning_rate=learning_rate, gamma=0.99, seed=member_seed, verbose=0,
+        return PPO(policy, vec, n_steps=n_steps, batch_size=min(128, n_steps * n_envs), learning_rate=learning_rate, gamma=0.99, seed=member_seed, verbose=0,
                    policy_kwargs=kwargs, tensorboard_log=str(logdir) if logdir else None)
 
     def clone(data: list[Demonstration], round_seed: int, what: str) -> Any:
@@ -454,6 +503,12 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
 
     if previous is not None:
         model = PPO.load(previous, env=vec, tensorboard_log=str(logdir) if logdir else None)
+    elif init is not None:
+        start = PPO.load(init, device="cpu")
+        model = new_model(seed, start.policy.net_arch)
+        model.policy.load_state_dict(start.policy.state_dict())
+        with torch.no_grad():
+            model.policy.log_std.fill_(log_std)
     elif not demonstrations:
         model = new_model(seed)
     else:
@@ -471,7 +526,30 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
                 progress(self.model.num_timesteps)
             return True
 
-    callbacks = CallbackList([CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"), Progress()])
+    class CriticWarmup(BaseCallback):
+        """Holds the actor while the value function alone learns, until ``critic_warmup`` steps: the first
+        advantages of a policy started from a clone come from a value function fitted to other returns, and
+        PPO updates on them undo the cloned behaviour."""
+
+        def _hold(self, held: bool) -> None:
+            policy = self.model.policy
+            for param in [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]:
+                param.requires_grad_(not held)
+
+        def _on_training_start(self) -> None:
+            self._hold(self.model.num_timesteps < critic_warmup)
+
+        def _on_rollout_end(self) -> None:
+            self._hold(self.model.num_timesteps < critic_warmup)
+
+        def _on_training_end(self) -> None:
+            self._hold(False)
+
+        def _on_step(self) -> bool:
+            return True
+
+    callbacks = CallbackList([CheckpointCallback(max(checkpoint_every // n_envs, 1), str(ckpt_dir), name_prefix="ppo"), Progress(),
+                              CriticWarmup()])
     remaining = max(timesteps - model.num_timesteps, 0) if previous is not None else timesteps
     if remaining > 0:
         model.learn(remaining, callback=callbacks, reset_num_timesteps=previous is None, tb_log_name="ppo")
@@ -512,6 +590,12 @@ def main(argv: list[str] | None = None) -> int:
                         "scripted policy changes)")
     p.add_argument("--log-std", type=float, default=-1.6, help="initial log standard deviation of the actions, default -1.6")
     p.add_argument("--learning-rate", type=float, default=1e-4, help="PPO learning rate, default 1e-4")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start PPO from this policy file (agents/weights/ppo.zip, say) instead of cloning or a fresh network; "
+                        "its action spread is reset to --log-std")
+    p.add_argument("--critic-warmup", type=int, default=0,
+                   help="steps at the start of PPO during which only the value function learns (the actor is held), default 0")
+    p.add_argument("--n-steps", type=int, default=256, help="steps per environment in each PPO rollout, default 256")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
@@ -537,6 +621,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"error: --demo-noise must be comma-separated numbers in [0, 1), got {args.demo_noise!r}", file=sys.stderr)
         return 2
+    if args.init is not None and (args.demos > 0 or args.resume or args.timesteps == 0 or not args.init.is_file()):
+        print(f"error: --init needs an existing policy file, --timesteps > 0, and neither --demos nor --resume; got {args.init}",
+              file=sys.stderr)
+        return 2
+    if args.critic_warmup < 0 or args.n_steps < 2:
+        print(f"error: --critic-warmup must be >= 0 and --n-steps >= 2, got {args.critic_warmup} and {args.n_steps}", file=sys.stderr)
+        return 2
     if args.demo_cache is not None and args.demo_cache.exists() and not args.demo_cache.is_dir():
         print(f"error: --demo-cache must be a folder (it is created if missing), and {args.demo_cache} is a file", file=sys.stderr)
         return 2
@@ -552,8 +643,8 @@ def main(argv: list[str] | None = None) -> int:
     out = train(args.timesteps, args.out, anatomies=anatomies, targets=targets, n_envs=args.envs, observation=args.observation,
                 image_size=args.image_size, logdir=args.logdir, checkpoint_every=args.checkpoint_every, resume=args.resume,
                 seed=args.seed, progress=progress, demos=args.demos, dagger=args.dagger, log_std=args.log_std, learning_rate=args.learning_rate,
-                demo_cache=args.demo_cache, clones=args.clones, demo_noise=demo_noise,
-                report=lambda line: tqdm.write(line, file=sys.stderr))
+                demo_cache=args.demo_cache, clones=args.clones, demo_noise=demo_noise, init=args.init,
+                critic_warmup=args.critic_warmup, n_steps=args.n_steps, report=lambda line: tqdm.write(line, file=sys.stderr))
     bar.close()
     print(f"policy saved to {out}")
     return 0

@@ -138,3 +138,54 @@ def test_the_shipped_policy_loads_by_default_and_drives() -> None:
         obs, *_ = env.step(actions[-1])
     env.close()
     assert np.mean([a[0] for a in actions]) > 0.1  # it advances from the upper trachea
+
+
+def test_ppo_from_a_policy_file_holds_the_actor_during_the_critic_warmup(tmp_path) -> None:
+    import torch
+    from stable_baselines3 import PPO
+
+    from agents.policies import DEFAULT_PPO
+
+    start = PPO.load(DEFAULT_PPO, device="cpu").policy.state_dict()
+    args = ["--init", str(DEFAULT_PPO), "--envs", "1", "--anatomies", "21", "--targets", "RMB", "--image-size", "64",
+            "--timesteps", "64", "--n-steps", "32", "--log-std", "-2.5", "--logdir", str(tmp_path / "tb")]
+
+    def changed(out) -> dict[str, bool]:
+        after = PPO.load(out, device="cpu").policy.state_dict()
+        return {k: not torch.equal(after[k], start[k]) for k in start}
+
+    assert main([*args, "--critic-warmup", "1000", "--out", str(tmp_path / "held.zip")]) == 0
+    held = changed(tmp_path / "held.zip")
+    assert any(v for k, v in held.items() if k.startswith("value_net") or ".value_net." in k)
+    actor = [k for k in held if k.startswith("action_net") or ".policy_net." in k]
+    assert actor and not any(held[k] for k in actor)
+    assert torch.allclose(PPO.load(tmp_path / "held.zip", device="cpu").policy.log_std, torch.tensor(-2.5))
+
+    assert main([*args, "--critic-warmup", "0", "--out", str(tmp_path / "free.zip")]) == 0
+    assert any(changed(tmp_path / "free.zip")[k] for k in actor)
+
+
+def test_a_missing_init_file_or_init_with_demonstrations_is_refused(tmp_path, capsys) -> None:
+    assert main(["--init", str(tmp_path / "missing.zip"), "--timesteps", "10"]) == 2
+    assert main(["--init", "agents/weights/ppo.zip", "--demos", "1", "--timesteps", "10"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("--init" in line for line in err)
+
+
+def test_a_training_environment_given_several_anatomies_visits_them_in_turn_reproducibly() -> None:
+    from agents.train import make_env
+
+    def episodes() -> list[tuple[str, str, list[float]]]:
+        env = make_env([21, 22, 23], ["RMB", "LMB"], "topological", 64)()
+        out = []
+        for k in range(4):
+            _, info = env.reset(seed=5 if k == 0 else None)
+            for _ in range(3):
+                obs, _, _, _, info = env.step(np.array([0.5, 0.1, 0.0, 0.0], np.float32))
+            out.append((env.unwrapped.anatomy.name, env.unwrapped.target, [*obs["probabilities"], *info["tip_pos"]]))
+        env.close()
+        return out
+
+    first = episodes()
+    assert [a for a, _, _ in first] == ["seed21", "seed22", "seed23", "seed21"]
+    assert first == episodes()
