@@ -84,6 +84,12 @@ Tried and not kept:
   the trachea looking for RMB's out-of-view lumen, which the scripted policy's own run never did).
 - Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
+- The scripted policy's stuck clock as one more input key (the frames at the estimated node modulo its
+  ``stuck_frames``, 300: ``node_frames`` saturates at 600 frames, and in the lost episode of anatomy
+  107 to LB1+2 the ensemble made the first stuck retreat late and short and never the later ones, where
+  its teacher retracts at every 300 frames in a blind end): five clones on the same 420 demonstrations
+  (the key recomputed into the cached episodes, checked against their ``node_frames``) reached 85.0 % on
+  51-60 (119 of 140, SPL 0.76; 15 episodes lost and 8 won against the shipped five); not kept.
 - Giving the policy that choice ready-made (the slot of the lumen to head for, and the box around the
   active lumens, as two more input keys): 85.0 % on 51-60 (119 of 140); the code was not kept.
 - **PPO fine-tuning of the shipped ensemble** (``--init agents/weights/ppo.zip --critic-warmup 20000
