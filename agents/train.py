@@ -2,9 +2,10 @@
 
 PPO from stable-baselines3 on the environment's observation (``topological`` by default: the localizer's
 estimate only), with one environment per process (``--envs``), each visiting its share of the training
-anatomies in turn, one episode each, and drawing a random target at every episode. TensorBoard logs go to ``--logdir``; checkpoints are written
-every ``--checkpoint-every`` steps beside the output, and ``--resume`` continues from the newest one (the
-step count carries on). Train on training anatomies only: the evaluation anatomies must stay unseen.
+anatomies in turn, one episode each, and drawing a random target at every episode. TensorBoard logs go
+to ``--logdir``; checkpoints are written every ``--checkpoint-every`` steps beside the output, and
+``--resume`` continues from the newest one (the step count carries on). Train on training anatomies
+only: the evaluation anatomies must stay unseen.
 
 **Warm start** (``--demos N``): PPO from scratch needs millions of rendered steps to find the lumen at
 all (a rendered, localized step costs about 10 ms on one core here, so a million steps is hours on
@@ -476,7 +477,7 @@ def train(timesteps: int, out: Path, *, anatomies: list[int | str], targets: lis
     if demos > 0 and previous is None:
         for level in demo_noise:
             demonstrations += collect(f"scripted demonstrations{f' (noise {level:g})' if level > 0 else ''}", seed, noise=level)
-    # each process takes every n_envs-th training anatomy in turn (one process per anatomy when there are fewer)
+    # process i takes every n_envs-th training anatomy from the i-th (with fewer anatomies than processes, they share)
     factories = [make_env(list(anatomies[i % len(anatomies)::n_envs]), targets, observation, image_size)
                  for i in range(n_envs)]
     vec = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
