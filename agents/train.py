@@ -21,7 +21,8 @@ policy with K-times wider layers, 1.7 MB for K = 5). The shipped ``agents/weight
 ``python -m agents.train --demos 420 --clones 5 --timesteps 0`` (one scripted episode to each of the 14
 targets in each of the 30 training anatomies 21-50, 343 of which reached their target; 19 min of
 collection and 10 min of cloning on this machine's two cores): **84.3 %** of the 14 targets on the
-evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``), and
+evaluation anatomies 101-110 (118 of 140, SPL 0.76; ``python -m agents.evaluate --policy ppo``; 90.0
+and 87.1 % with ``--seed 1`` and ``--seed 2``, where the scripted policy reaches 90.0 and 97.9 %), and
 94.3 % (SPL 0.86) on the validation anatomies 51-55 (``--anatomies 51-55``: neither training nor
 evaluation anatomies, used to choose between variants) and 87.1 % (SPL 0.77) on 56-60, a second
 validation set first run after it was chosen: 90.7 % (127 of 140, SPL 0.81) on 51-60. Its first clone
