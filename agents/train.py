@@ -216,9 +216,10 @@ def make_env(anatomy: int | str | list[int | str], targets: list[str], observati
             env = WithPolicyMemory(env)
         return gym.wrappers.RecordEpisodeStatistics(env)
 
+    anatomies = anatomy if isinstance(anatomy, list) else [anatomy]
+
     def thunk() -> gym.Env:
-        several = isinstance(anatomy, list) and len(anatomy) > 1
-        env = AnatomyRotation(build, anatomy) if several else build(anatomy[0] if isinstance(anatomy, list) else anatomy)
+        env = AnatomyRotation(build, anatomies) if len(anatomies) > 1 else build(anatomies[0])
         return RandomTarget(env, targets)
 
     return thunk
