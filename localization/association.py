@@ -57,7 +57,15 @@ paper is vague, and why:
   go where the kept ones say "up" now is, and a new label goes only to a track near where the kept
   ones put it (``MAX_NEW_LABEL_OFFSET``). Without that, the label of a sibling that had left the view
   went to the next lumen to appear, anywhere (from LMB, LLB6's label on a second blob of LB1+2, which
-  blocked the entry into TriLUL).
+  blocked the entry into TriLUL). Lost tracks that keep a label take part in the inversion check at
+  the place they were last seen (they still say where their lumen is; they neither fix the roll nor
+  count in the fit): a lumen detected again a few pixels off, too far for the tracker's IoU, is a new
+  track beside its own lost one, and checked against the active labels alone it took a free label
+  that lies on the other side of the lost one (closed loop at TriLUL: LB1+2's lumen came back below
+  its lost track and took LB5, an orifice of LB4+5, which lies to the right; the scripted policy then
+  went into LB1+2 for LB4+5). The scripted policy on anatomies 101-110 at seeds 0, 1, 2 went from
+  134, 130, 136 to 137, 134, 133 of 140 targets (404 of 420; LB1+2 and LB4+5 from 50 to 53 of 60); the
+  recorded training and switch sequences do not change (BT 93.0 and 84.6 %).
 * **Only what is in view counts.** The number of tracked lumens that selects the layout is the number
   of *active* tracks ("tracked lumens in the current frame", Fig. 4), and only active tracks get new
   labels. A lost track keeps a label that is still valid (it may come back), but it neither forces a
@@ -186,6 +194,7 @@ def _label_layout(
         labels.setdefault(t.id, None)
     active = [t for t in tracks if t.active]
     kept = [(t.box.center, positions[labels[t.id]]) for t in active if labels[t.id] is not None]
+    lost = [(t.box.center, positions[labels[t.id]]) for t in tracks if not t.active and labels[t.id] is not None]
     new = sorted((t for t in active if labels[t.id] is None), key=lambda t: (t.box.center[0], t.id))
     free = [label for label in layout if label not in labels.values()]
     if len(active) < 2 or not new or not free:
@@ -195,6 +204,7 @@ def _label_layout(
         scale, centre_p, centre_q = fit
         turn = scale / abs(scale)
         kept = [(p, _turn(q, turn)) for p, q in kept]
+        lost = [(p, _turn(q, turn)) for p, q in lost]
         free_at = {f: _turn(positions[f], turn) for f in free}
         off = {
             (t.id, f): abs(complex(*t.box.center) - centre_p - scale * (complex(*positions[f]) - centre_q)) / abs(scale)
@@ -211,7 +221,7 @@ def _label_layout(
                 if any(off.get((t.id, f), 0.0) > MAX_NEW_LABEL_OFFSET for t, f in zip(chosen, names)):
                     continue
                 pairs = [(t.box.center, free_at[f]) for t, f in zip(chosen, names)]
-                if not _consistent(pairs, kept):
+                if not _consistent(pairs, kept + lost):
                     continue
                 misfit = _misfit(kept + pairs)
                 if best is None or misfit < best[0] - 1e-12:

@@ -54,6 +54,22 @@ other node:
   policy 127 -> 128 of 140 targets. Of the 12 frames it blocks over all 17 recorded sequences, 11
   were right (the truth at or below the estimate). It relies on the sibling not being labelled as an
   orifice of S_{t-1}, which on the synthetic test frames it is (TriLUL -> LMB is then not seen).
+  And only while the scope has pulled back at least ``rise_retraction`` from the deepest point it
+  reached since the location last changed (:attr:`Observation.retraction`, see the next rule): at a
+  branching point the tip bends and bumps against the carina, single frames read backward (expansion
+  down to -0.06) while the count flickers from one lumen to several, and in closed loop at TriLUL's
+  carina, the estimate still at LMB and every lumen in view labelled with one of TriLUL's orifices or
+  not at all, two such frames (each weighing up to ``max_weight`` frames) moved the estimate to TRA,
+  module D confirmed it, and the episode was lost (the scripted policy to LB4+5 on anatomies 102 and
+  104, seed 1). ``rise_retraction = 0.1``, the wall ahead 10 % further than at the deepest point (1.5 mm
+  from 15 mm): those flickers summed to 0.02-0.06, and a real retraction at the policy's 9 mm/s passes
+  0.1 within a few frames. The recorded training and switch sequences do not change (BT 93.0 and 84.6
+  %, BT+D 93.7 and 84.4 % with and without it), nor do they at 0.05; at 0.2 and 0.3 BT on the training
+  sequences loses 0.06 point. In closed loop (``python -m agents.evaluate --policy scripted --seed S``,
+  anatomies 101-110, seeds 0, 1, 2): 135, 126, 137 of 140 targets without it, 134, 130, 136 with it (400
+  of 420 against 398; the two lost are LB9+10 episodes that reach the target without it by another
+  path), and 137, 134, 133 (404) with the lost-label check of :mod:`localization.association` added;
+  0.1 is the only value run in closed loop.
 * backward, and the scope has pulled back ``retract_run`` from the deepest point it reached since the
   location last changed (:attr:`Observation.retraction`: minus the flow's expansion summed, floored at
   zero, i.e. the log of how much further the wall ahead is than it was from there): it has backed out
@@ -235,6 +251,7 @@ class TopologicalFilter:
         expansion_unit: float | None = 0.014,
         max_weight: float = 3.0,
         retract_run: float | None = 1.0,
+        rise_retraction: float = 0.1,
         entry_offset: float | None = 0.3,
     ) -> None:
         widest = max(len(tree.children(n)) for n in tree.nodes)
@@ -251,6 +268,8 @@ class TopologicalFilter:
             raise ValueError(f"entry_offset must be in [0, 0.5] or None, got {entry_offset}")
         if retract_run is not None and not retract_run > 0.0:
             raise ValueError(f"retract_run must be positive or None, got {retract_run}")
+        if not rise_retraction >= 0.0:
+            raise ValueError(f"rise_retraction must be at least 0, got {rise_retraction}")
         if expansion_unit is not None and not expansion_unit > 0.0:
             raise ValueError(f"expansion_unit must be positive or None, got {expansion_unit}")
         if not max_weight > 0.0 or max_weight * max(p_forward * widest, p_backward) > 1.0:
@@ -265,6 +284,7 @@ class TopologicalFilter:
         self.expansion_unit = expansion_unit
         self.max_weight = max_weight
         self.retract_run = retract_run
+        self.rise_retraction = rise_retraction
         self.entry_offset = entry_offset
         self._transition = {
             Direction.FORWARD: self._matrix(p_forward, forward=True),
@@ -327,6 +347,7 @@ class TopologicalFilter:
             parent_in_view = (
                 obs.rise_age is not None
                 and obs.rise_age < self.rise_window
+                and obs.retraction >= self.rise_retraction
                 and not set(obs.active_labels) <= set(orifices(self.tree, here))
             )
             backed_out = self.retract_run is not None and obs.retraction >= self.retract_run

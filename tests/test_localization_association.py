@@ -202,3 +202,16 @@ def test_a_free_label_is_not_given_to_a_lumen_off_its_direction(tree):
     assert associate(above, "RMB", tree)[2] is None
     right = [Track(id=1, box=box_at(110, 150), label="BI"), Track(id=2, box=box_at(200, 140))]
     assert associate(right, "RMB", tree)[2] == "TriRUL"
+
+
+def test_a_free_label_is_not_given_against_a_lost_lumens_place(tree):
+    # At TriLUL with LB3 in view and LB1+2's lumen lost for two frames (detected again, its box moved
+    # too far for the tracker: a new track just below it). LB4+5's orifice LB5 lies right of LB1+2 in
+    # the tree file, so the new lumen below LB1+2's last place does not take it (checked against LB3
+    # alone, as before lost lumens counted, it took LB5).
+    pos = label_positions(tree, "TriLUL")
+    x12, y12 = 128 + 60 * pos["LB1+2"][0], 128 + 60 * pos["LB1+2"][1]
+    lost = Track(id=1, box=box_at(x12, y12, 8), label="LB1+2", active=False, n_lost=2)
+    lb3 = Track(id=2, box=box_at(128 + 60 * pos["LB3"][0], 128 + 60 * pos["LB3"][1], 8), label="LB3")
+    new = Track(id=3, box=box_at(x12 + 5, y12 + 40, 8))
+    assert associate([lost, lb3, new], "TriLUL", tree) == {1: "LB1+2", 2: "LB3", 3: None}

@@ -21,8 +21,9 @@ def step(f: TopologicalFilter, obs: Observation, d: Direction) -> str:
     return f.node
 
 
-def obs(active=(), lost=0, rise_age=None) -> Observation:
-    return Observation(n_active=len(active), n_lost=lost, active_labels=tuple(active), rise_age=rise_age)
+def obs(active=(), lost=0, rise_age=None, retraction=0.0) -> Observation:
+    return Observation(n_active=len(active), n_lost=lost, active_labels=tuple(active), rise_age=rise_age,
+                       retraction=retraction)
 
 
 def neighbours(tree: AirwayTree, node: str) -> set[str]:
@@ -174,8 +175,20 @@ def test_backward_one_to_two_lumens_retracts_to_the_parent(tree):
     for _ in range(10):
         assert step(f, obs([None]), BWD) == "LMB"
     # Retracting into TRA's branching point: LMB's far end (still labelled TriLUL) and RMB, unlabelled.
-    nodes = [step(f, obs(["TriLUL", None], rise_age=k), BWD) for k in range(4)]
+    nodes = [step(f, obs(["TriLUL", None], rise_age=k, retraction=0.2), BWD) for k in range(4)]
     assert nodes[0] == "LMB" and nodes[-1] == "TRA"
+
+
+def test_a_rise_without_a_sustained_retraction_is_not_the_parent(tree):
+    # At a branching point the tip bends and bumps; single frames read backward while the lumen count
+    # flickers from one to several (closed loop at TriLUL's carina, estimate LMB): no retraction.
+    f = TopologicalFilter(tree)
+    f.reset("LMB")
+    for k in range(10):
+        assert step(f, obs(["LB3", "LB1+2", None], rise_age=k, retraction=0.05), BWD) == "LMB"
+    f = TopologicalFilter(tree, rise_retraction=0.0)
+    f.reset("LMB")
+    assert "TRA" in [step(f, obs(["LB3", "LB1+2", None], rise_age=k, retraction=0.05), BWD) for k in range(10)]
 
 
 def test_two_of_the_nodes_own_orifices_while_backward_are_not_a_retraction(tree):
@@ -227,7 +240,7 @@ def test_commit_rejects_invalid_beliefs(tree):
     [{"p_forward": 0.6}, {"p_forward": -0.1}, {"p_backward": 1.5}, {"miss_strong": 0.0}, {"miss_weak": 1.2},
      {"miss_backward": 0.0},
      {"rise_window": 0}, {"expansion_unit": 0.0}, {"max_weight": 0.0}, {"max_weight": 100.0},
-     {"retract_run": 0.0}, {"entry_offset": 0.6}, {"entry_offset": -0.1}],
+     {"retract_run": 0.0}, {"rise_retraction": -0.1}, {"entry_offset": 0.6}, {"entry_offset": -0.1}],
 )
 def test_invalid_parameters(tree, kwargs):
     with pytest.raises(ValueError):
@@ -254,10 +267,11 @@ def test_lumen_count_memory_reports_rises_from_one():
 def test_a_rise_moves_the_location_only_once(tree):
     f = TopologicalFilter(tree)
     f.reset("TriLUL")
-    f.observe([track(0)])
+    f.observe([track(0)], -0.05)
+    f.observe([track(0)], -0.05)
     nodes = []
     for _ in range(8):  # retracting: LMB's branching point comes into view and stays
-        nodes.append(step(f, f.observe([track(0), track(1)]), BWD))
+        nodes.append(step(f, f.observe([track(0), track(1)], -0.01), BWD))
     assert nodes[0] == "TriLUL" and nodes[-1] == "LMB" and "TRA" not in nodes
 
 
