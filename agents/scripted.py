@@ -44,7 +44,8 @@ learned parameters, and anatomies 21-26, among the PPO training anatomies, were 
 targets against 96.4 % on 101-110 (90.0 and 97.9 % there with ``--seed 1`` and ``--seed 2``; 65.5
 and 91.4 % before module C read sustained retractions and stopped reading a lone lumen at the image
 edge as an entry, :mod:`localization.bayes`), both before module C's ``rise_retraction`` and module
-B's lost-label check, which brought 101-110 to 97.9, 95.7 and 95.0 % at seeds 0, 1, 2: the right
+B's lost-label check, which brought 101-110 to 97.9, 95.7 and 95.0 % at seeds 0, 1, 2 and the
+validation anatomies 51-60, held out for this policy, from 86.4 to 91.4 % (``--anatomies 51-60``): the right
 side past RMB fails most (RB4+5 1 of 6, RB9+10 2, RLL7 and TriRLL 3), where the localizer misses
 the entry into BI (the right upper lobe's orifice is never in view, and BI's branching point is then
 labelled as RMB's). Tried and not kept (on 101-110 unless said, all before those two changes):

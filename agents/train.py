@@ -30,7 +30,11 @@ alone, the previously shipped kind of policy, reached 87.1 % (SPL 0.71) on 51-55
 single clone 80.7 % on 101-110 and 78.6 % on 51-55. The scripted policy it imitates reaches 86.4 % (121
 of 140, SPL 0.78) on 51-60 (90.0 and 82.9 % on the two halves), where neither was tuned, and 96.4 % on
 101-110, where its constants were chosen: the ensemble drives better than its teacher on the anatomies
-that are new to both.
+that are new to both. Those figures are from before module C's ``rise_retraction`` and module B's
+lost-label check (:mod:`localization.bayes`, :mod:`localization.association`); with them the same
+weights reach 89.3, 90.0 and 88.6 % on 101-110 at seeds 0, 1, 2 (375 of 420, SPL 0.80, 0.80, 0.79;
+the scripted policy 97.9, 95.7, 95.0 %) and 91.4 % on 51-60 (128 of 140, SPL 0.82), as many as the
+scripted policy there (91.4 %, SPL 0.82).
 
 Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
 demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
@@ -84,6 +88,11 @@ Tried and not kept:
   with the aim point's offset), and entered the sibling branch (TriRUL). Both episodes had also gone
   differently from the scripted policy's own well before that (in 108 the scope crept 300 frames along
   the trachea looking for RMB's out-of-view lumen, which the scripted policy's own run never did).
+- Cloning again after module C's ``rise_retraction`` and module B's lost-label check
+  (:mod:`localization.bayes`, :mod:`localization.association`) changed what the localizer reports: the
+  same command, 420 new demonstrations (354 reached their target, against 343), 23 min of collection and
+  8 of cloning: 88.6 % on 51-60 (124 of 140, SPL 0.79) against the shipped five's 91.4 % (128, SPL 0.82)
+  under the same localizer; not kept.
 - Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - The scripted policy's stuck clock as one more input key (the frames at the estimated node modulo its
