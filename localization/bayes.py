@@ -65,7 +65,9 @@ other node:
   from 15 mm): those flickers summed to 0.02-0.06, and a real retraction at the policy's 9 mm/s passes
   0.1 within a few frames. The recorded training and switch sequences do not change (BT 93.0 and 84.6
   %, BT+D 93.7 and 84.4 % with and without it), nor do they at 0.05; at 0.2 and 0.3 BT on the training
-  sequences loses 0.06 point. In closed loop (``python -m agents.evaluate --policy scripted --seed S``,
+  sequences loses 0.06 point. On the closed-loop recordings (``data/sim/closedloop``, replayed, before
+  the lost-label check) BT reads 68.3 % at 0 and 0.1, 69.9 at 0.2, 68.5 at 0.3, BT+D 67.5-67.6 at 0 to
+  0.2 and 66.8 at 0.3. In closed loop (``python -m agents.evaluate --policy scripted --seed S``,
   anatomies 101-110, seeds 0, 1, 2): 135, 126, 137 of 140 targets without it, 134, 130, 136 with it (400
   of 420 against 398; the two lost are LB9+10 episodes that reach the target without it by another
   path), and 137, 134, 133 (404) with the lost-label check of :mod:`localization.association` added;
