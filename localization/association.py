@@ -194,11 +194,11 @@ def _label_layout(
         labels.setdefault(t.id, None)
     active = [t for t in tracks if t.active]
     kept = [(t.box.center, positions[labels[t.id]]) for t in active if labels[t.id] is not None]
-    lost = [(t.box.center, positions[labels[t.id]]) for t in tracks if not t.active and labels[t.id] is not None]
     new = sorted((t for t in active if labels[t.id] is None), key=lambda t: (t.box.center[0], t.id))
     free = [label for label in layout if label not in labels.values()]
     if len(active) < 2 or not new or not free:
         return labels, _misfit(kept)
+    lost = [(t.box.center, positions[labels[t.id]]) for t in tracks if not t.active and labels[t.id] is not None]
     fit = _similarity(kept)
     if fit is not None:  # two or more kept labels: turn the free labels' positions by the roll they show
         scale, centre_p, centre_q = fit
@@ -213,6 +213,7 @@ def _label_layout(
     else:
         free_at = {f: positions[f] for f in free}
         off = {}
+    placed = kept + lost  # what a new label must not contradict; lost ones neither fix the roll nor count in the fit
     # Exhaustive: the tree has at most five labels in a layout, so a few hundred candidates at worst.
     for k in range(min(len(new), len(free)), 0, -1):
         best: tuple[float, tuple[Track, ...], tuple[str, ...]] | None = None
@@ -221,7 +222,7 @@ def _label_layout(
                 if any(off.get((t.id, f), 0.0) > MAX_NEW_LABEL_OFFSET for t, f in zip(chosen, names)):
                     continue
                 pairs = [(t.box.center, free_at[f]) for t, f in zip(chosen, names)]
-                if not _consistent(pairs, kept + lost):
+                if not _consistent(pairs, placed):
                     continue
                 misfit = _misfit(kept + pairs)
                 if best is None or misfit < best[0] - 1e-12:
