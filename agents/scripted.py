@@ -41,7 +41,7 @@ The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed 
 anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
 learned parameters, and anatomies 21-26, among the PPO training anatomies, were never used for it). Held out, on 21-26
 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reached 75.0 % of the 14
-targets against 96.4 % on 101-110 (90.0 and 97.9 % there with ``--seed 1`` and ``--seed 2``; 65.5
+targets (76.2 % now, with the two localizer changes below) against 96.4 % on 101-110 (90.0 and 97.9 % there with ``--seed 1`` and ``--seed 2``; 65.5
 and 91.4 % before module C read sustained retractions and stopped reading a lone lumen at the image
 edge as an entry, :mod:`localization.bayes`), both before module C's ``rise_retraction`` and module
 B's lost-label check, which brought 101-110 to 97.9, 95.7 and 95.0 % at seeds 0, 1, 2 and the

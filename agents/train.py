@@ -92,7 +92,9 @@ Tried and not kept:
   (:mod:`localization.bayes`, :mod:`localization.association`) changed what the localizer reports: the
   same command, 420 new demonstrations (354 reached their target, against 343), 23 min of collection and
   8 of cloning: 88.6 % on 51-60 (124 of 140, SPL 0.79) against the shipped five's 91.4 % (128, SPL 0.82)
-  under the same localizer; not kept.
+  under the same localizer; not kept. Averaging those five with the shipped five (ten clones of two
+  demonstration sets, packed with :func:`pack_ensemble`, 5 MB): 88.6 % on 51-60 (124 of 140, SPL 0.80;
+  20 of the 140 pairs changed outcome, 8 gained and 12 lost); not kept.
 - Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - The scripted policy's stuck clock as one more input key (the frames at the estimated node modulo its

@@ -74,6 +74,29 @@ paper is vague, and why:
   it; that lumen is the current branch's far end, not yet any one child. New labels are given only
   while two or more lumens are active; a label given then is kept by the lumen that remains, and that
   labelled lone lumen is what module C reads as "entered this child".
+
+Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
+51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
+
+* **Departed labels.** A labelled lumen dropped by the tracker gives its label back only to a new track
+  within a quarter of the frame's longer side of where it was last seen (lumens come back where they
+  left; in closed loop TriRUL's label, its lumen gone off the right edge at RMB, went to a lumen in
+  the middle of the view inside BI). Replayed: BT / BT+D 67.5 / 69.4 -> 76.3 / 72.9 % on the
+  closed-loop recordings, 84.6 -> 85.6 % (BT) on the switch sequences, training sequences unchanged;
+  closed loop, scripted: 128 -> 119 of 140. Only for lumens that left across the image border: 73.0 /
+  73.3 % replayed, 128 -> 124 in closed loop. The lumen refused the label stays unlabelled, module C
+  ignores unlabelled lumens, and the labelled one beside it then reads as a lone entry (anatomy 57 to
+  RLL7: at BI, RB5's lumen alone entered RB4+5).
+* **A lumen resolving into its orifices.** A new track whose centre lies inside a box that a labelled,
+  still active track had in the last 3 frames (outside its current box) is taken to be one of that
+  label's orifices: the label is expanded and both tracks take its orifices (the case: BI seen from
+  RMB splits into RLL7 and RB4+5, the new piece took TriRUL, and the estimate stayed at RMB; PPO,
+  anatomy 109 to RB4+5, lost at every seed). Replayed: switch sequences 84.6 -> 85.7 % (BT; TriRLL's
+  82 -> 91 %), training and closed-loop recordings unchanged; closed loop: scripted 128 -> 128 of 140,
+  PPO 128 -> 127, and PPO on 101-110 at seed 0 125 -> 122 (109 RB4+5 and 104 RB9+10 won, five lost,
+  three of them to LB9+10; not analysed). With a window of 5 frames and lost tracks allowed to split,
+  a lumen detected again with a smaller core box was split from its own lost track (RMB relabelled
+  TriRUL at TRA on a switch sequence).
 """
 
 from __future__ import annotations

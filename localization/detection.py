@@ -224,6 +224,20 @@ class LumenDetector:
 
     ``k``, ``max_dark_ratio`` and ``mask_level`` are as in the module docstring. ``merge_fraction=0``
     merges nothing; ``core_boxes=False`` boxes whole components.
+
+    **What the remaining errors are** (the 7 test sequences at IoU > 0.3, 6366 matches of 7442
+    ground-truth and 7334 detected boxes): of the 1076 missed ground-truth boxes, 405 overlap a
+    detection at IoU 0.1-0.3, which mostly contains them at about 5 times their area (the detector boxes
+    the dark orifice, the ground truth the part of it deeper than 2.5 times the frame's median depth);
+    363 share one detection with another ground-truth box (two deep holes of one orifice, its own
+    orifices, boxed as one); 176 have no detection near; 694 of the 1076 are boxes under 2 % of the
+    frame. Tried and not kept, against the defaults' 83.5 / 90.0 % on the training sequences: the core
+    as the pixels darker than a fixed fraction of the field of view's median (the ground truth's depth
+    ratio read as inverse-square brightness; 82.5 / 88.7 % at 0.15, lower at 0.25 and 0.35), Otsu
+    again within the core (81.1 / 87.5 %), a level 0.7 of the way from the darkest level to Otsu's
+    (82.5 / 88.9 %); and, against 82.0 / 86.1 % on the training and switch sequences pooled, each
+    piece of the core as its own box when two or more pieces hold 30 % of the largest one's pixels
+    (73.5 / 87.0 %: the core breaks up where the ground truth does not).
     """
 
     k: int = 5
