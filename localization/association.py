@@ -85,8 +85,8 @@ Tried and not kept (replayed on the recorded sequences, then in closed loop on t
   closed-loop recordings, 84.6 -> 85.6 % (BT) on the switch sequences, training sequences unchanged;
   closed loop, scripted: 128 -> 119 of 140. Only for lumens that left across the image border: 73.0 /
   73.3 % replayed, 128 -> 124 in closed loop. The lumen refused the label stays unlabelled, module C
-  ignores unlabelled lumens, and the labelled one beside it then reads as a lone entry (anatomy 57 to
-  RLL7: at BI, RB5's lumen alone entered RB4+5).
+  ignores unlabelled lumens, and the labelled one beside it, the only labelled lumen in view, then
+  reads as an entry (anatomy 57 to RLL7: at BI, RB5's lumen beside an unlabelled one entered RB4+5).
 * **A lumen resolving into its orifices.** A new track whose centre lies inside a box that a labelled,
   still active track had in the last 3 frames (outside its current box) is taken to be one of that
   label's orifices: the label is expanded and both tracks take its orifices (the case: BI seen from
