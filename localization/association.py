@@ -257,11 +257,11 @@ def _label_layout(
     return labels, _misfit(kept)
 
 
-def _consistent(pairs: list[tuple[Point, Point]], kept: list[tuple[Point, Point]]) -> bool:
-    """Every pair of (box centre, label position) involving a new one points the way its labels do,
-    within MAX_PAIR_ANGLE_DEG."""
+def _consistent(pairs: list[tuple[Point, Point]], placed: list[tuple[Point, Point]]) -> bool:
+    """Every pair of (box centre, label position) involving a new one, among the new ``pairs`` and
+    against the ``placed`` labels (kept and lost), points the way its labels do, within MAX_PAIR_ANGLE_DEG."""
     for i, (p, q) in enumerate(pairs):
-        for p2, q2 in pairs[i + 1 :] + kept:
+        for p2, q2 in pairs[i + 1 :] + placed:
             dp, dq = (p[0] - p2[0], p[1] - p2[1]), (q[0] - q2[0], q[1] - q2[1])
             dot = dp[0] * dq[0] + dp[1] * dq[1]
             if dot <= MIN_PAIR_COS * math.hypot(*dp) * math.hypot(*dq):
