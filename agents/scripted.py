@@ -39,16 +39,16 @@ the parent's branching point before it does.
 
 The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
 anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
-learned parameters, and anatomies 21-26, among the PPO training anatomies, were never used for it). Held out, on 21-26
-(``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reached 75.0 % of the 14
-targets (76.2 % now, with the two localizer changes below) against 96.4 % on 101-110 (90.0 and 97.9 % there with ``--seed 1`` and ``--seed 2``; 65.5
-and 91.4 % before module C read sustained retractions and stopped reading a lone lumen at the image
-edge as an entry, :mod:`localization.bayes`), both before module C's ``rise_retraction`` and module
-B's lost-label check, which brought 101-110 to 97.9, 95.7 and 95.0 % at seeds 0, 1, 2 and the
-validation anatomies 51-60, held out for this policy, from 86.4 to 91.4 % (``--anatomies 51-60``): the right
-side past RMB fails most (RB4+5 1 of 6, RB9+10 2, RLL7 and TriRLL 3), where the localizer misses
-the entry into BI (the right upper lobe's orifice is never in view, and BI's branching point is then
-labelled as RMB's). Tried and not kept (on 101-110 unless said, all before those two changes):
+learned parameters, and anatomies 21-26, among the PPO training anatomies, were never used for it).
+Held out, on 21-26 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches
+76.2 % of the 14 targets, against 97.9, 95.7 and 95.0 % on 101-110 at seeds 0, 1, 2; on the
+validation anatomies 51-60, held out for it too, 91.4 % (``--anatomies 51-60``). Before module C's
+``rise_retraction`` and module B's lost-label check these were 75.0 % on 21-26, 96.4, 90.0 and 97.9
+% on 101-110 and 86.4 % on 51-60; before module C read sustained retractions and stopped reading a
+lone lumen at the image edge as an entry (:mod:`localization.bayes`), 65.5 % on 21-26 and 91.4 % on
+101-110 at seed 0. On 21-26 the right side past RMB fails most (RB4+5 1 of 6, TriRLL 2, RLL7 and
+RB9+10 3), where the localizer misses the entry into BI (the right upper lobe's orifice is never
+in view, and BI's branching point is then labelled as RMB's). Tried and not kept (on 101-110 unless said, all before those two changes):
 searching for a lost wanted lumen where it was last seen relative to the others (above or below
 as well as left or right), bending there while backing off slowly (90.0 %) or holding the insertion
 (88.6 %), or creeping on as now (22 against 21 of the 42 episodes to the seven hardest targets on
