@@ -34,7 +34,8 @@ that are new to both. Those figures are from before module C's ``rise_retraction
 lost-label check (:mod:`localization.bayes`, :mod:`localization.association`); with them the same
 weights reach 89.3, 90.0 and 88.6 % on 101-110 at seeds 0, 1, 2 (375 of 420, SPL 0.80, 0.80, 0.79;
 the scripted policy 97.9, 95.7, 95.0 %) and 91.4 % on 51-60 (128 of 140, SPL 0.82), as many as the
-scripted policy there (91.4 %, SPL 0.82).
+scripted policy there (91.4 %, SPL 0.82); seeds 3 and 4, run to size the noise, gave 90.7 and 86.4 %
+(89.0 % over the five seeds, 623 of 700, SPL 0.80).
 
 Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
 demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
@@ -95,6 +96,17 @@ Tried and not kept:
   under the same localizer; not kept. Averaging those five with the shipped five (ten clones of two
   demonstration sets, packed with :func:`pack_ensemble`, 5 MB): 88.6 % on 51-60 (124 of 140, SPL 0.80;
   20 of the 140 pairs changed outcome, 8 gained and 12 lost); not kept.
+- **Twice the anatomies** (``--anatomies 21-50,61-90 --demos 840 --clones 5 --timesteps 0``: one scripted
+  episode to each target in 60 training anatomies, the 30 added ones, 61-90, neither validation nor
+  evaluation anatomies; with the current localizer 725 of the 840 reached their target; 43 min of
+  collection and 20 of cloning; mean squared action error 0.0003 on the 471 368 training steps): 90.0 %
+  on 51-60 (126 of 140, SPL 0.79) against the shipped five's 91.4 % (128, SPL 0.82), 8 pairs gained and
+  10 lost; not kept. Averaged with the shipped five (ten clones, :func:`pack_ensemble`, 5 MB): 91.4 %
+  (128 of 140, SPL 0.82), a tie, with a gentler touch (mean wall force 0.003 N, maximum 0.36 N, against
+  0.015 and 10.1 N); not run on 101-110, since a tie on the validation anatomies is no reason to change
+  the shipped policy. Together with the rows above: five ways of getting more or other data into the
+  clones (a second demonstration set, noise, DAgger, twice the anatomies, ten clones) all land within
+  three episodes of the shipped five on 51-60, which is the size of the closed loop's own churn.
 - Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - The scripted policy's stuck clock as one more input key (the frames at the estimated node modulo its
