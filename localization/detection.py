@@ -239,16 +239,16 @@ class LumenDetector:
     piece of the core as its own box when two or more pieces hold 30 % of the largest one's pixels
     (73.5 / 87.0 %: the core breaks up where the ground truth does not).
 
-    Measured and not yet adopted: a lumen at the image border often comes with a crescent of shaded wall
+    Measured and not adopted: a lumen at the image border often comes with a crescent of shaded wall
     that the darkest cluster joins to it, and the crescent's far rim falls in the core, so the core's box
     runs along the border at several times the lumen's height. Boxing only the core pieces that hold at
     least 20 % of the largest piece's pixels (still one box per component) gave 83.8 / 90.4 % on the
     training sequences (from 83.5 / 90.0), 82.6 / 86.8 % on training and switch pooled (from 82.0 / 86.1)
     and 87.3 / 86.0 % on the test sequences (from 86.8 / 85.5); 10-80 % were within half a point of each
     other on training and switch; a 5x5 opening of the core instead was worse (82.1 / 88.6 % on
-    training). Half a point does not reach the target, and it changes the boxes module B labels in
-    closed loop, where changes of a few frames flip outcomes both ways: it waits for a closed-loop run of
-    both policies.
+    training). Half a point does not reach the target, and in closed loop on the validation anatomies
+    51-60 (``python -m agents.evaluate --anatomies 51-60``) the scripted policy went from 128 to 124 of
+    140 targets and the PPO policy stayed at 128 (SPL 0.82 -> 0.83), so it was not adopted.
     """
 
     k: int = 5
