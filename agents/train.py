@@ -104,9 +104,9 @@ Tried and not kept:
   10 lost; not kept. Averaged with the shipped five (ten clones, :func:`pack_ensemble`, 5 MB): 91.4 %
   (128 of 140, SPL 0.82), a tie, with a gentler touch (mean wall force 0.003 N, maximum 0.36 N, against
   0.015 and 10.1 N); not run on 101-110, since a tie on the validation anatomies is no reason to change
-  the shipped policy. Together with the rows above: five ways of getting more or other data into the
-  clones (a second demonstration set, noise, DAgger, twice the anatomies, ten clones) all land within
-  three episodes of the shipped five on 51-60, which is the size of the closed loop's own churn.
+  the shipped policy. Together with the rows above: none of five ways of getting more or other data into
+  the clones (a second demonstration set, noise, DAgger, ten clones, twice the anatomies) beat the
+  shipped five on 51-60; the best of them tied it.
 - Ten clones instead of five (``--clones 10``, the same 420 demonstrations): 86.4 % on 51-60 (121 of 140,
   SPL 0.78): the same 94.3 % on 51-55, 78.6 % on 56-60 against the shipped five's 87.1 %.
 - The scripted policy's stuck clock as one more input key (the frames at the estimated node modulo its
