@@ -247,7 +247,7 @@ class LumenDetector:
     and 87.3 / 86.0 % on the test sequences (from 86.8 / 85.5); 10-80 % were within half a point of each
     other on training and switch; a 5x5 opening of the core instead was worse (82.1 / 88.6 % on
     training). Half a point does not reach the target, and in closed loop on the validation anatomies
-    51-60 (``python -m agents.evaluate --anatomies 51-60``) the scripted policy went from 128 to 124 of
+    51-60 (``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``) the scripted policy went from 128 to 124 of
     140 targets and the PPO policy stayed at 128 (SPL 0.82 -> 0.83), so it was not adopted.
     """
 
