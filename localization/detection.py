@@ -249,6 +249,21 @@ class LumenDetector:
     training). Half a point does not reach the target, and in closed loop on the validation anatomies
     51-60 (``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``) the scripted policy went from 128 to 124 of
     140 targets and the PPO policy stayed at 128 (SPL 0.82 -> 0.83), so it was not adopted.
+
+    Where the headroom is (scratch scripts, every second frame of the training and switch sequences):
+    the components of a single grey level per frame (3x3 opening, the same area, fill and aspect
+    filters, one box each), with the level picked per frame against the ground truth, reach 94.3 / 96.6
+    % on the training sequences and 95.7 / 93.7 % on the switch sequences: frame by frame, the ground
+    truth is very nearly a level set of the image. No rule tried picks that level from the image: one
+    level for all frames (at best 72 / 83 %), a multiple of the median, the mean, the 10th percentile or
+    a K-means centre (at best 78 / 92 % on training, 77 / 88 % on switch, with the 10th percentile), the
+    darkest K-means cluster's upper level for K = 3-12 (at most 74 / 88 %), a ridge regression of the
+    picked level on histogram percentiles and K-means levels (fitted on training, 78 / 87 % on switch),
+    the level giving the most kept components (precision under 55 %), or OpenCV's MSER regions darker
+    than the darkest cluster's upper level (at best 77 / 84 % where these defaults have 83 / 90 %). And
+    within this class's components a per-component oracle (the best core level among the component's own
+    levels, one box or one per piece) reaches only 79 / 93 % on training: what the per-frame level
+    separates, the darkest cluster's components have already joined or dropped.
     """
 
     k: int = 5

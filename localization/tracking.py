@@ -27,6 +27,32 @@ also made the accuracy far less sensitive to the filter's time constants); a rea
 counted 2 frames later than without confirmation, well within the time the scope takes to cross a
 branching point. The class default, ``min_hits=1``, is the paper's tracker (and what the tracking
 baselines use).
+
+Tried and not kept (a worktree copy; replayed on the recorded sequences, then in closed loop):
+
+* **Containment.** A detection also continuing a track when at least 90 % of the smaller box lies in
+  the other, below IoU 0.3. The case: on the switch sequence of anatomy 25, RMB's box seen from the
+  trachea (127-236 px wide) became BI's far end (126-182 px) as TriRUL's part of the dark core fell
+  away; the track ended, the lumen came back unlabelled, and when BI and TriRUL then showed as two
+  lumens they were labelled with the trachea's children, LMB and RMB, left to right: the estimate
+  stayed at TRA while the scope went down RMB (97 frames with LMB's label on BI's lumen). With the
+  rule BT+D had that sequence's node right in 93.8 % of its frames instead of 71.9 %, the training and
+  switch sequences' frames pooled in 88.5 % instead of 86.7 % (80 and 97 % containment within 0.3 points
+  of 90), the closed-loop recordings' in 59.6 % instead of 53.9 %; but the test sequences went down
+  (``python -m localization.evaluate --data data/sim/test``: BT 95.3 -> 94.0 %, BT+D 95.6 -> 94.8 %;
+  TriRUL's test04 97.0 -> 92.8 % for BT+D).
+  Closed loop: on the validation anatomies 51-60 scripted 128 -> 129 and PPO 128 -> 130 of 140 (SPL
+  0.82 -> 0.84 for both), on 101-110 at seed 0 scripted 137 -> 132 and PPO 125 -> 121. Containment in
+  one direction only (the new box inside the track's, a shrinking lumen): 86.7 -> 88.3 % and 53.9 ->
+  59.9 % replayed, scripted on 51-60 128 -> 122 (six of anatomy 58's seven right-side targets lost).
+* **Merges.** With containment, a detection that continues one track while covering the centre of
+  another track active in the previous frame (two lumens seen as one, as the scope turns at the main
+  carina and the ridge between the bronchi dims) continues neither and starts a new, unlabelled track;
+  the case, closed loop, PPO on anatomy 108 to RLL7: LMB's and RMB's lumens merged into one box, which
+  kept LMB's track, then shrank onto RMB's lumen still labelled LMB, and the policy looked right of
+  "LMB" for 300 frames. Replayed: 86.7 -> 88.2 % (training and switch), 53.9 -> 56.7 % (closed-loop
+  recordings); 51-60: scripted 128 -> 129, PPO 128 -> 131 (SPL 0.82 -> 0.82). Not run further once
+  containment itself lost on the test sequences and at seed 0.
 """
 
 from __future__ import annotations
