@@ -51,8 +51,9 @@ Tried and not kept (a worktree copy; replayed on the recorded sequences, then in
   the case, closed loop, PPO on anatomy 108 to RLL7: LMB's and RMB's lumens merged into one box, which
   kept LMB's track, then shrank onto RMB's lumen still labelled LMB, and the policy looked right of
   "LMB" for 300 frames. Replayed: 86.7 -> 88.2 % (training and switch), 53.9 -> 56.7 % (closed-loop
-  recordings); 51-60: scripted 128 -> 129, PPO 128 -> 131 (SPL 0.82 -> 0.82). Not run further once
-  containment itself lost on the test sequences and at seed 0.
+  recordings); 51-60: scripted 128 -> 129, PPO 128 -> 131 (SPL 0.82 -> 0.82). The merge rule alone,
+  without containment: 86.8 % (training and switch), 52.7 % (closed-loop recordings), BT / BT+D 95.3 /
+  95.5 % on the test sequences; 51-60: scripted 128 -> 126, PPO 128 -> 130 (SPL 0.81 for both), a tie.
 """
 
 from __future__ import annotations
