@@ -250,7 +250,8 @@ class LumenDetector:
     51-60 (``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``) the scripted policy went from 128 to 124 of
     140 targets and the PPO policy stayed at 128 (SPL 0.82 -> 0.83), so it was not adopted.
 
-    Where the headroom is (scratch scripts, every second frame of the training and switch sequences):
+    Where the headroom is (scratch scripts, every second to fourth frame of the training and switch
+    sequences):
     the components of a single grey level per frame (3x3 opening, the same area, fill and aspect
     filters, one box each), with the level picked per frame against the ground truth, reach 94.3 / 96.6
     % on the training sequences and 95.7 / 93.7 % on the switch sequences: frame by frame, the ground
