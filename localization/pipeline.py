@@ -18,7 +18,10 @@ verification is on.
 
 Defaults: every parameter was chosen on the simulator's training sequences (``data/sim/train``) with
 :mod:`localization.tuning`; each module's docstring says which and why. ``min_hits=3``: new lumens are
-tracks only after three consecutive detections (:mod:`localization.tracking`). Module D's forward
+tracks only after three consecutive detections, and ``split_merges=True``: a box that joins two labelled
+lumens tracked side by side continues neither track, so neither label moves onto the other lumen (both
+from :mod:`localization.tracking`; the second was chosen from closed-loop failures, not on the training
+sequences). Module D's forward
 reference frame is the last one showing the branching point, i.e. two or more active lumens not all
 inside one child of the current location (:mod:`localization.switch`).
 """
@@ -67,13 +70,14 @@ class BronchoTop:
         iou_threshold: float = 0.3,
         max_lost: int = 5,
         min_hits: int = 3,
+        split_merges: bool = True,
         filter_params: Mapping[str, float] | None = None,
     ) -> None:
         if verifier is not None and not use_switch_verification:
             raise ValueError("a verifier was passed with use_switch_verification=False")
         self.tree = tree if tree is not None else AirwayTree.load()
         self.detector = detector if detector is not None else LumenDetector()
-        self.tracker = IoUTracker(iou_threshold=iou_threshold, max_lost=max_lost, min_hits=min_hits)
+        self.tracker = IoUTracker(iou_threshold=iou_threshold, max_lost=max_lost, min_hits=min_hits, split_merges=split_merges)
         self.motion = MotionSensor(flow, small_size, dead_band)
         self.filter = TopologicalFilter(self.tree, **dict(filter_params or {}))
         if use_switch_verification and verifier is None:

@@ -156,3 +156,55 @@ def test_a_tentative_track_does_not_steal_a_confirmed_tracks_detection():
     assert [(t.id, t.box) for t in tracks] == [(confirmed.id, shifted(LEFT, 3))]
     tracks = tracker.update([shifted(LEFT, 6), RIGHT])
     assert [t.id for t in tracks] == [confirmed.id, confirmed.id + 1]
+
+
+@pytest.mark.parametrize("split_merges", [False, True])
+def test_two_labelled_lumens_seen_as_one_box(split_merges):
+    # One box over both lumens continues the left track by IoU (1/3 > 0.3); with split_merges it continues
+    # neither, since it holds the centre of the right track, which has no detection of its own.
+    tracker = IoUTracker(min_hits=1, split_merges=split_merges)
+    left, right = tracker.update([LEFT, RIGHT])
+    tracker.set_labels({left.id: "LMB", right.id: "RMB"})
+    merged = Box(LEFT.x0, LEFT.y0, RIGHT.x1, LEFT.y1)
+    tracks = {t.id: t for t in tracker.update([merged])}
+    assert not tracks[right.id].active
+    if split_merges:
+        assert not tracks[left.id].active
+        (new,) = [t for t in tracks.values() if t.id not in (left.id, right.id)]
+        assert new.active and new.box == merged and new.label is None
+    else:
+        assert set(tracks) == {left.id, right.id}
+        assert tracks[left.id].active and tracks[left.id].box == merged and tracks[left.id].label == "LMB"
+
+
+def test_a_box_over_another_tracks_centre_is_no_merge_while_that_track_keeps_its_own_box():
+    a, b = Box(9, 0, 27, 10), Box(19, 0, 36, 10)
+    d1, d2 = Box(13, 0, 22, 10), Box(9, 0, 28, 10)  # d2 holds a's centre, but a continues with d1
+    tracker = IoUTracker(min_hits=1, split_merges=True)
+    ta, tb = tracker.update([a, b])
+    tracker.set_labels({ta.id: "LMB", tb.id: "RMB"})
+    tracks = tracker.update([d1, d2])
+    assert {t.id: t.box for t in tracks} == {ta.id: d1, tb.id: d2}
+
+
+
+def test_one_lumen_boxed_whole_then_by_its_core_is_no_merge():
+    # The detector's box of one lumen flickers between its dark core and the whole dark region: the two
+    # tracks are nested, not side by side, and the whole region's track was lost while the core's was seen.
+    core, whole = Box(80, 90, 110, 150), Box(80, 55, 190, 150)
+    tracker = IoUTracker(min_hits=1, split_merges=True)
+    (t_core,) = tracker.update([core])
+    tracker.update([core, whole])
+    t_whole = next(t for t in tracker.tracks if t.id != t_core.id)
+    tracker.set_labels({t_core.id: "TriLUL", t_whole.id: "LB4+5"})
+    tracker.update([core])
+    tracks = {t.id: t for t in tracker.update([shifted(whole, 2)])}
+    assert set(tracks) == {t_core.id, t_whole.id} and tracks[t_whole.id].active
+
+
+def test_a_labelled_lumen_joined_by_an_unlabelled_blob_keeps_its_track():
+    tracker = IoUTracker(min_hits=1, split_merges=True)
+    left, right = tracker.update([LEFT, RIGHT])
+    tracker.set_labels({left.id: "TriLUL"})
+    tracks = {t.id: t for t in tracker.update([Box(LEFT.x0, LEFT.y0, RIGHT.x1, LEFT.y1)])}
+    assert tracks[left.id].active and tracks[left.id].label == "TriLUL"
