@@ -49,10 +49,10 @@ held-out figure.
 Measured against the same code without it, with the benchmark set as recorded on one machine: test
 sequences BT 94.77 -> 94.76 %, BT+D 95.05 -> 95.03 %; closed loop (``python -m agents.evaluate``) on
 101-110 at seeds 0 / 1 / 2, the PPO policy 125 / 126 / 124 -> 134 / 136 / 133 of 140 (375 -> 403 of
-420; SPL 0.80 / 0.80 / 0.79 -> 0.84 / 0.84 / 0.83), the scripted policy at seeds 0 / 1 137 / 134 -> 137 /
-135 (SPL 0.91 / 0.88 -> 0.91 / 0.89); the nominal anatomy's scripted episode to LB4+5 (the main job)
-unchanged. Not yet run with this version: the scripted policy at seed 2, and the validation anatomies
-51-60.
+420; SPL 0.80 / 0.80 / 0.79 -> 0.84 / 0.84 / 0.83), the scripted policy 137 / 134 / 133 ->
+137 / 135 / 133 (404 -> 405 of 420; SPL 0.91 / 0.88 / 0.87 -> 0.91 / 0.89 / 0.87); the nominal anatomy's
+scripted episode to LB4+5 (the main job) unchanged. Not yet run with this version: the validation
+anatomies 51-60.
 
 Versions measured on the way, each against the same code without the rule, with the benchmark set as
 recorded on one machine (test sequences: BT 94.77, BT+D 95.05 % without it):
