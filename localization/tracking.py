@@ -205,8 +205,8 @@ class IoUTracker:
         for k, other in enumerate(self._tracks):
             if k == i or not other.active or other.label is None or k in matched or _intersect(mine.box, other.box):
                 continue
-            cx, cy = (other.box[0] + other.box[2]) / 2.0, (other.box[1] + other.box[3]) / 2.0
-            if box[0] <= cx <= box[2] and box[1] <= cy <= box[3]:
+            cx, cy = other.box.center
+            if box.x0 <= cx <= box.x1 and box.y0 <= cy <= box.y1:
                 return True
         return False
 
