@@ -51,8 +51,9 @@ sequences BT 94.77 -> 94.76 %, BT+D 95.05 -> 95.03 %; closed loop (``python -m a
 101-110 at seeds 0 / 1 / 2, the PPO policy 125 / 126 / 124 -> 134 / 136 / 133 of 140 (375 -> 403 of
 420; SPL 0.80 / 0.80 / 0.79 -> 0.84 / 0.84 / 0.83), the scripted policy 137 / 134 / 133 ->
 137 / 135 / 133 (404 -> 405 of 420; SPL 0.91 / 0.88 / 0.87 -> 0.91 / 0.89 / 0.87); the nominal anatomy's
-scripted episode to LB4+5 (the main job) unchanged. Not yet run with this version: the validation
-anatomies 51-60.
+scripted episode to LB4+5 (the main job) unchanged. Held out (run after the rule was fixed): PPO at
+seeds 3 / 4 on 101-110, 127 / 121 -> 133 / 134 of 140 (SPL 0.81 / 0.78 -> 0.82 / 0.84); the validation
+anatomies 51-60, PPO 128 -> 131 (SPL 0.82 -> 0.83), scripted 128 -> 128.
 
 Versions measured on the way, each against the same code without the rule, with the benchmark set as
 recorded on one machine (test sequences: BT 94.77, BT+D 95.05 % without it):
