@@ -1,6 +1,7 @@
 """Per-frame latency of BronchoTop's stages and of every localizer, on one CPU core, at 256x256.
 
     python -m benchmarks.localization [--data DIR ...] [--json PATH] [--frames N] [--repeat R]
+                                      [--detector kmeans|levelset]
 
 The process is pinned to one core (``os.sched_setaffinity``) with one torch and one OpenCV thread, so
 the numbers are those of a single core whatever the machine. Frames are the first ``--frames`` frames of
@@ -11,7 +12,8 @@ times; the first pass is a warm-up and is not counted.
 
 Reported: the median milliseconds of each BronchoTop stage (:attr:`BronchoTop.timings`) and of the whole
 ``update`` for BT (A+B+C) and BT+D (A+B+C+D), against the 3 ms per frame target, and the median
-``update`` of the baselines B1-B3 and B4. BT+D and B4 use their trained weights when present and
+``update`` of the baselines B1-B3 and B4, with module A's detector for BT, BT+D and B1-B3 chosen by
+``--detector`` (``kmeans``, the paper's, by default; ``levelset``, :mod:`localization.level_sets`). BT+D and B4 use their trained weights when present and
 otherwise randomly initialised networks of the same architecture (marked ``untrained``; the cost is
 the same, the decisions, and so how often the verifier runs, are not).
 
@@ -19,7 +21,7 @@ Writes JSON (default ``benchmarks/results/localization.json``)::
 
     {"format": "bronchotop-benchmark-v1", "cpu": core, "torch_threads": 1, "opencv_threads": 1,
      "frame_size": [256, 256], "frames": n, "repeat": r, "source": "synthetic" or [dirs],
-     "target_ms": 3.0,
+     "target_ms": 3.0, "detector": "kmeans" | "levelset",
      "methods": {name: {"median_ms": ms, "p90_ms": ms, "weights": "trained" | "untrained" | null,
                         "stages_ms": {stage: median ms} (BT and BT+D only),
                         "meets_target": bool (BT and BT+D only)}}}
@@ -38,6 +40,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from localization.evaluate import DETECTORS, make_detector
 
 DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "localization.json"
 TARGET_MS = 3.0
@@ -116,6 +120,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=DEFAULT_JSON, help=f"output JSON (default {DEFAULT_JSON})")
     parser.add_argument("--frames", type=int, default=200, help="frames per pass (default 200)")
     parser.add_argument("--repeat", type=int, default=4, help="passes, the first a warm-up (default 4)")
+    parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
+                        help="module A's detector for BT, BT+D and B1-B3 (default kmeans)")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.repeat < 2:
         print("error: --frames must be at least 1 and --repeat at least 2", file=sys.stderr)
@@ -137,17 +143,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         frames = recorded_frames(args.data, args.frames) if args.data else synthetic_frames(args.frames)
-    except SequenceError as exc:
+        detector = make_detector(args.detector)
+    except ValueError as exc:  # SequenceError, InputError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     tree = AirwayTree.load()
     siamese_trained = SIAMESE_WEIGHTS.is_file()
     cnn_trained = CNN_WEIGHTS.is_file()
     localizers: dict[str, tuple[Any, str | None]] = {
-        "BT": (BronchoTop(tree, use_switch_verification=False), None),
-        "BT+D": (BronchoTop(tree, verifier=SwitchVerifier() if siamese_trained else SwitchVerifier(untrained=True)),
-                 "trained" if siamese_trained else "untrained"),
-        **{name: (tracking_baseline(name, tree), None) for name in RULES},
+        "BT": (BronchoTop(tree, use_switch_verification=False, detector=detector), None),
+        "BT+D": (BronchoTop(tree, verifier=SwitchVerifier() if siamese_trained else SwitchVerifier(untrained=True),
+                            detector=detector), "trained" if siamese_trained else "untrained"),
+        **{name: (tracking_baseline(name, tree, detector=detector), None) for name in RULES},
         "B4": (KeuthLocalizer(tree) if cnn_trained else
                KeuthLocalizer(tree, weights=CNNCheckpoint(untrained_cnn(len(tree.nodes)), tree.nodes, DEFAULT_INPUT_SIZE, 0.01)),
                "trained" if cnn_trained else "untrained"),
@@ -166,10 +173,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "format": "bronchotop-benchmark-v1", "cpu": core, "torch_threads": torch.get_num_threads(),
         "opencv_threads": cv2.getNumThreads(), "frame_size": [SIZE, SIZE], "frames": len(frames),
         "repeat": args.repeat, "source": list(args.data) if args.data else "synthetic", "target_ms": TARGET_MS,
+        "detector": args.detector,
         "methods": methods,
     }
     print(f"one core (cpu {core}), {len(frames)} frames of {SIZE}x{SIZE} x {args.repeat - 1} timed passes, "
-          f"source: {'synthetic' if not args.data else ', '.join(args.data)}")
+          f"source: {'synthetic' if not args.data else ', '.join(args.data)}, detector {args.detector}")
     print(f"{'stage (median ms)':<20}{'BT':>9}{'BT+D':>9}")
     for s in STAGES:
         print(f"{s:<20}{methods['BT']['stages_ms'][s]:9.3f}{methods['BT+D']['stages_ms'][s]:9.3f}")

@@ -264,7 +264,10 @@ class LumenDetector:
     than the darkest cluster's upper level (at best 77 / 84 % where these defaults have 83 / 90 %). And
     within this class's components a per-component oracle (the best core level among the component's own
     levels, one box or one per piece) reaches only 79 / 93 % on training: what the per-frame level
-    separates, the darkest cluster's components have already joined or dropped.
+    separates, the darkest cluster's components have already joined or dropped. Keeping the components
+    of many levels and letting a small trained scorer choose among them
+    (:class:`~localization.level_sets.LevelSetDetector`) reaches 90.3 / 90.2 % on the test sequences
+    (86.8 / 85.5 % here); that module says why it is not yet the pipeline's detector.
     """
 
     k: int = 5

@@ -18,7 +18,9 @@ Reported, and how:
   run interleaved frame by frame, so each frame is decoded once and all methods see the same machine
   load.
 * **Lumen detection** (Table II), for sequences with ``lumens.json``: module A's detector
-  (:class:`~localization.detection.LumenDetector`) on every frame listed there, against the ground-truth
+  (:class:`~localization.detection.LumenDetector`, or with ``--detector levelset`` the learned
+  :class:`~localization.level_sets.LevelSetDetector`, which then also serves BT, BT+D and B1-B3) on
+  every frame listed there, against the ground-truth
   boxes. A detection and a ground-truth box match when their IoU exceeds the threshold, one-to-one
   (maximum number of matches, then largest summed IoU, as in the tracker); precision = matches /
   detections and recall = matches / ground-truth boxes, pooled over the frames. Reported at IoU > 0.3,
@@ -63,7 +65,7 @@ from localization.pipeline import BronchoTop
 from localization.sequences import Recording, SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
 from localization.tree import AirwayTree
-from localization.types import Box, Estimate
+from localization.types import Box, Detector, Estimate
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -100,23 +102,26 @@ def parse_methods(text: str) -> list[str]:
 
 
 def build_localizers(
-    methods: Sequence[str], tree: AirwayTree, siamese_weights: Path | None = None, cnn_weights: Path | None = None
+    methods: Sequence[str], tree: AirwayTree, siamese_weights: Path | None = None, cnn_weights: Path | None = None,
+    detector: Detector | None = None,
 ) -> tuple[dict[str, Localizer], dict[str, str]]:
-    """The localizers of ``methods`` and, for those skipped, why (their default weights are missing)."""
+    """The localizers of ``methods`` and, for those skipped, why (their default weights are missing).
+
+    ``detector`` is module A's detector for BT, BT+D and B1-B3 (default: the paper's K-means one)."""
     built: dict[str, Localizer] = {}
     skipped: dict[str, str] = {}
     for method in methods:
         if method == "BT":
-            built[method] = BronchoTop(tree, use_switch_verification=False)
+            built[method] = BronchoTop(tree, use_switch_verification=False, detector=detector)
         elif method == "BT+D":  # torch is imported only for BT+D and B4
             from localization.switch import DEFAULT_WEIGHTS as SIAMESE_DEFAULT
             from localization.switch import SwitchVerifier
 
             path = _weights_path(siamese_weights, SIAMESE_DEFAULT, method, skipped)
             if path is not None:
-                built[method] = BronchoTop(tree, verifier=_load(lambda: SwitchVerifier(path), path))
+                built[method] = BronchoTop(tree, verifier=_load(lambda: SwitchVerifier(path), path), detector=detector)
         elif method in RULES:
-            built[method] = tracking_baseline(method, tree)
+            built[method] = tracking_baseline(method, tree, detector=detector)
         else:
             from localization.baselines.keuth import DEFAULT_WEIGHTS as CNN_DEFAULT
             from localization.baselines.keuth import KeuthLocalizer
@@ -138,6 +143,24 @@ def _weights_path(given: Path | None, default: Path, method: str, skipped: dict[
     train = "localization.train_siamese" if method == "BT+D" else "localization.train_cnn"
     skipped[method] = f"no weights at {default} (train them with `python -m {train} --data DIR ... --out {default}`)"
     return None
+
+
+DETECTORS = ("kmeans", "levelset")
+
+
+def make_detector(name: str, weights: Path | None = None) -> Detector:
+    """Module A's detector by name (:data:`DETECTORS`); ``weights`` only for ``levelset``."""
+    if name == "kmeans":
+        if weights is not None:
+            raise InputError("--detector-weights is for --detector levelset")
+        return LumenDetector()
+    from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector
+
+    path = weights if weights is not None else DEFAULT_WEIGHTS
+    try:
+        return LevelSetDetector(path)
+    except (FileNotFoundError, ValueError) as exc:
+        raise InputError(str(exc)) from None
 
 
 def _load(make: Callable[[], Any], path: Path) -> Any:
@@ -395,7 +418,8 @@ JSON report (--json): {"format": "bronchotop-evaluation-v1", "methods": [run met
 "skipped": {method: reason}, "sequences": [{"name", "path", "frames", "meta": meta.json or null,
 "accuracy": {method: fraction}, "latency_ms": {method: median ms}, "detection": null or DET}],
 "average_accuracy": {method: mean over sequences}, "latency_ms": {method: {"median": ms, "frames": n}},
-"detection": pooled DET or null, "detection_iou_thresholds": [0.3, 0.5], "predictions_method": method or null}
+"detection": pooled DET or null, "detection_iou_thresholds": [0.3, 0.5], "predictions_method": method or null,
+"detector": "kmeans" or "levelset"}
 with DET = {"frames", "ground_truth", "detections", "latency_ms", "iou": {"0.3": {"matched", "precision",
 "recall"}, "0.5": {...}}} (precision/recall null when undefined). Exit status 2 on bad input."""
 
@@ -419,6 +443,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="method whose predictions --predictions writes (default: BT+D if run, else the first)")
     parser.add_argument("--siamese-weights", type=Path, metavar="PT", help="BT+D weights (default localization/weights/siamese.pt)")
     parser.add_argument("--cnn-weights", type=Path, metavar="PT", help="B4 weights (default localization/weights/cnn.pt)")
+    parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
+                        help="module A's detector for BT, BT+D, B1-B3 and the detection table: kmeans (default, the "
+                        "paper's darkest K-means cluster) or levelset (learned level-set components, "
+                        "localization.level_sets)")
+    parser.add_argument("--detector-weights", type=Path, metavar="NPZ",
+                        help="lumen scorer for --detector levelset (default localization/weights/lumen_scorer.npz)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for BT+D and B4 (default 1)")
     args = parser.parse_args(argv)
 
@@ -437,14 +467,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             if rec.name in names and (args.plots or args.predictions):
                 raise InputError(f"two sequences named {rec.name} ({names[rec.name]}, {rec.path}): output files would clash")
             names[rec.name] = rec.path
-        localizers, skipped = build_localizers(methods, tree, args.siamese_weights, args.cnn_weights)
+        detector = make_detector(args.detector, args.detector_weights)
+        localizers, skipped = build_localizers(methods, tree, args.siamese_weights, args.cnn_weights, detector)
         if not localizers:
             raise InputError("no method can run: " + "; ".join(f"{m} {why}" for m, why in skipped.items()))
         run = list(localizers)
         target = args.predictions_method or ("BT+D" if "BT+D" in run else run[0])
         if args.predictions is not None and target not in run:
             raise InputError(f"--predictions-method {target} was skipped: {skipped[target]}")
-        detector = LumenDetector() if any(r.lumens is not None for r in recordings) else None
+        if not any(r.lumens is not None for r in recordings):
+            detector = None
         results = []
         with torch_threads(args.threads), tqdm(total=sum(len(r) for r in recordings), unit="frame",
                                                file=sys.stderr, dynamic_ncols=True) as bar:
@@ -461,6 +493,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     report = summarize(results, run, skipped, target if args.predictions is not None else None)
+    report["detector"] = args.detector
     print(format_tables(report), end="")
     if args.json is not None:
         atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n"))

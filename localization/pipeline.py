@@ -40,7 +40,7 @@ from localization.detection import LumenDetector, to_gray
 from localization.flow import DEAD_BAND, FlowEstimator, MotionSensor
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
-from localization.types import Estimate
+from localization.types import Detector, Estimate
 
 if TYPE_CHECKING:
     from localization.switch import SwitchVerifier
@@ -63,7 +63,7 @@ class BronchoTop:
         *,
         use_switch_verification: bool = True,
         flow: FlowEstimator | None = None,
-        detector: LumenDetector | None = None,
+        detector: Detector | None = None,
         verifier: SwitchVerifier | None = None,
         small_size: int = 64,
         dead_band: float = DEAD_BAND,

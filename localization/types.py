@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -73,3 +73,11 @@ class Estimate:
     tracks: list[Track]
     direction: Direction
     switch_pending: bool
+
+
+class Detector(Protocol):
+    """Module A's detection stage: the paper's K-means detector or the learned level-set one."""
+
+    def __call__(self, frame: np.ndarray) -> list[Box]: ...
+
+    def detect_gray(self, gray: np.ndarray) -> list[Box]: ...

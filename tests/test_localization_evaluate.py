@@ -207,6 +207,9 @@ def test_bad_sequences_give_one_line_and_status_2(tmp_path, capsys, kind):
         (["--methods", "B1,B7"], "unknown method 'B7' in --methods; valid: BT,BT+D,B1,B2,B3,B4"),
         (["--methods", "B4", "--cnn-weights", "/nonexistent/cnn.pt"], "B4 weights /nonexistent/cnn.pt: no such file"),
         (["--methods", "B1", "--predictions-method", "B2"], "--predictions-method 'B2' is not among"),
+        (["--methods", "B1", "--detector", "levelset", "--detector-weights", "/nonexistent/s.npz"],
+         "/nonexistent/s.npz: no lumen scorer weights"),
+        (["--methods", "B1", "--detector-weights", "/nonexistent/s.npz"], "--detector-weights is for --detector levelset"),
     ],
 )
 def test_bad_options_give_one_line_and_status_2(dataset, capsys, args, fragment):
@@ -245,3 +248,15 @@ def test_plot_rows_follow_the_tree_order_with_the_root_on_top(dataset, tree):
     assert list(truth.get_ydata()) == [tree.index(n) for n in rec.labels]
     assert np.allclose(b1.get_ydata(), [tree.index(n) for n in predictions])
     assert b1.get_label() == "B1 (25.0%)"
+
+
+def test_levelset_detector_serves_the_localizers_and_the_detection_table(dataset, tmp_path, capsys, tree):
+    code, out, _ = run_cli(capsys, "--data", str(dataset / "test" / "seq_a"), "--methods", "BT,B1",
+                           "--detector", "levelset", "--json", str(tmp_path / "r.json"))
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert code == 0 and report["detector"] == "levelset"
+    # The synthetic descent's lumens are plain dark ellipses: both detectors find nearly all of them.
+    assert report["detection"]["iou"]["0.3"]["recall"] > 0.9
+    detector = evaluate.make_detector("levelset")
+    built, _ = evaluate.build_localizers(["BT", "B1"], tree, detector=detector)
+    assert built["BT"].detector is detector and built["B1"].detector is detector

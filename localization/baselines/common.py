@@ -23,7 +23,7 @@ from localization.detection import LumenDetector, to_gray
 from localization.flow import DEAD_BAND, FlowEstimator, MotionSensor
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
-from localization.types import Direction, Estimate, Track
+from localization.types import Detector, Direction, Estimate, Track
 
 
 def one_hot(tree: AirwayTree, node: str) -> np.ndarray:
@@ -66,7 +66,7 @@ class TrackedLocalizer:
         self,
         rule: LocationRule,
         *,
-        detector: LumenDetector | None = None,
+        detector: Detector | None = None,
         flow: FlowEstimator | None = None,
         iou_threshold: float = 0.3,
         max_lost: int = 5,

@@ -1,0 +1,112 @@
+"""The learned level-set detector: candidates, selection, weights file, the shipped scorer, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from localization.evaluate import count_matches
+from localization.level_sets import DEFAULT_WEIGHTS, FEATURES, LevelSetDetector, LumenScorer, candidates, select
+from localization.detection import to_gray
+from localization.sequences import write_recording
+from localization.synthetic import CARINA, synthetic_frame
+from localization.tracking import iou_matrix
+from localization.train_detector import main as train_main
+from localization.types import Box
+
+
+def test_candidates_include_each_known_lumen_and_nothing_on_a_featureless_frame():
+    frame, truth = synthetic_frame(lumens=CARINA)
+    cand = candidates(to_gray(frame))
+    assert cand.features.shape == (len(cand.boxes), len(FEATURES)) and np.all(np.isfinite(cand.features))
+    best = iou_matrix([Box(*b) for b in cand.boxes], truth).max(axis=0)
+    assert np.all(best > 0.7), best
+    for flat in (np.zeros((64, 64, 3), np.uint8), np.full((64, 64, 3), 200, np.uint8)):
+        assert len(candidates(to_gray(flat)).boxes) == 0
+
+
+def test_candidates_scale_back_to_the_frame_pixels():
+    frame, truth = synthetic_frame(width=512, height=512, lumens=CARINA)
+    cand = candidates(to_gray(frame), work_size=128)
+    assert cand.scale == (4.0, 4.0)
+    boxes = [Box(*(b * 4.0)) for b in cand.boxes]
+    assert np.all(iou_matrix(boxes, truth).max(axis=0) > 0.7)
+
+
+def test_select_keeps_the_best_of_nested_boxes_and_stops_at_the_threshold():
+    boxes = np.array([[10, 10, 50, 50], [15, 15, 45, 45], [100, 100, 140, 140], [200, 10, 240, 50]], np.float32)
+    scores = np.array([0.6, 0.9, 0.5, 0.2])
+    assert select(boxes, scores, threshold=0.3) == [1, 2]
+    assert select(boxes, scores, threshold=0.1) == [1, 2, 3]
+    assert select(boxes, scores, threshold=0.1, nest=1.0) == [1, 0, 2, 3]
+
+
+def _scorer(seed: int = 0) -> LumenScorer:
+    rng = np.random.default_rng(seed)
+    n = len(FEATURES)
+    layers = ((rng.normal(size=(n, 8)).astype(np.float32), np.zeros(8, np.float32)),
+              (rng.normal(size=(8, 1)).astype(np.float32), np.zeros(1, np.float32)))
+    return LumenScorer(np.zeros(n, np.float32), np.ones(n, np.float32), layers, 0.4, {"n_levels": 12, "work_size": 128})
+
+
+def test_weights_round_trip_and_bad_files_give_one_line_errors(tmp_path):
+    scorer = _scorer()
+    scorer.save(tmp_path / "s.npz")
+    loaded = LumenScorer.load(tmp_path / "s.npz")
+    x = np.random.default_rng(1).normal(size=(5, len(FEATURES))).astype(np.float32)
+    np.testing.assert_allclose(loaded(x), scorer(x), rtol=1e-6)
+    assert loaded.threshold == 0.4 and loaded.options == {"n_levels": 12, "work_size": 128}
+    assert LevelSetDetector(loaded).options == {"n_levels": 12, "work_size": 128}
+    with pytest.raises(FileNotFoundError, match="train_detector"):
+        LumenScorer.load(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="junk.npz"):
+        LumenScorer.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", format=np.array("something-else"))
+    with pytest.raises(ValueError, match="not a bronchotop-lumen-scorer-v1"):
+        LumenScorer.load(tmp_path / "other.npz")
+    with pytest.raises(ValueError, match="threshold"):
+        LevelSetDetector(loaded, threshold=1.5)
+
+
+def test_shipped_scorer_finds_the_known_lumens_of_a_synthetic_frame():
+    detector = LevelSetDetector(DEFAULT_WEIGHTS)
+    for seed in range(3):
+        frame, truth = synthetic_frame(lumens=CARINA, seed=seed)
+        boxes = detector(frame)
+        assert count_matches(boxes, truth, 0.3) == 2, (seed, boxes, truth)
+
+
+@pytest.mark.parametrize("frame", [np.zeros((64, 64, 3), np.uint8), np.full((64, 64, 3), 255, np.uint8)])
+def test_shipped_scorer_sees_no_lumen_in_featureless_frames(frame):
+    assert LevelSetDetector()(frame) == []
+
+
+def test_shipped_scorer_refuses_garbage_with_a_clear_error():
+    with pytest.raises(ValueError, match="uint8"):
+        LevelSetDetector()(np.zeros((8, 8, 3), np.float32))
+
+
+def test_training_writes_a_scorer_that_finds_the_lumens_it_was_trained_on(tmp_path, capsys):
+    layouts = [CARINA, CARINA[:1], CARINA[1:], ((0.5, 0.5, 0.12, 0.12),)]
+    for s in range(4):
+        frames, lumens = [], []
+        for k in range(6):
+            frame, boxes = synthetic_frame(lumens=layouts[(s + k) % 4], seed=10 * s + k)
+            frames.append(frame)
+            lumens.append(boxes)
+        write_recording(tmp_path / "data" / f"seq{s}", frames, ["TRA"] * 6, lumens)
+    out = tmp_path / "scorer.npz"
+    assert train_main(["--data", str(tmp_path / "data"), "--out", str(out), "--every", "1", "--epochs", "150",
+                       "--no-progress"]) == 0
+    assert "held-out threshold" in capsys.readouterr().out
+    detector = LevelSetDetector(out)
+    frame, truth = synthetic_frame(lumens=CARINA, seed=99)
+    assert count_matches(detector(frame), truth, 0.3) == 2
+
+
+def test_training_refuses_test_sequences(tmp_path, capsys):
+    frame, boxes = synthetic_frame()
+    write_recording(tmp_path / "t", [frame], ["TRA"], [boxes], meta={"split": "test"})
+    assert train_main(["--data", str(tmp_path / "t"), "--out", str(tmp_path / "s.npz"), "--no-progress"]) == 2
+    assert "test sequence" in capsys.readouterr().err and not (tmp_path / "s.npz").exists()
