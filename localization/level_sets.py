@@ -82,8 +82,8 @@ class Candidates:
     scale: tuple[float, float] = (1.0, 1.0)
 
 
-def candidates(gray: np.ndarray, *, n_levels: int = 24, min_area_fraction: float = 0.002, mask_level: int = 12,
-               work_size: int = 256) -> Candidates:
+def candidates(gray: np.ndarray, *, n_levels: int = 16, min_area_fraction: float = 0.002, mask_level: int = 12,
+               work_size: int = 128) -> Candidates:
     """Every level-set component of a uint8 grey frame that may be a lumen, with its :data:`FEATURES`.
 
     Shared by the detector and its training (:mod:`localization.train_detector`), so both see the same

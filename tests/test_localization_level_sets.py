@@ -19,7 +19,8 @@ def test_candidates_include_each_known_lumen_and_nothing_on_a_featureless_frame(
     frame, truth = synthetic_frame(lumens=CARINA)
     cand = candidates(to_gray(frame))
     assert cand.features.shape == (len(cand.boxes), len(FEATURES)) and np.all(np.isfinite(cand.features))
-    best = iou_matrix([Box(*b) for b in cand.boxes], truth).max(axis=0)
+    sx, sy = cand.scale
+    best = iou_matrix([Box(*(b * [sx, sy, sx, sy])) for b in cand.boxes], truth).max(axis=0)
     assert np.all(best > 0.7), best
     for flat in (np.zeros((64, 64, 3), np.uint8), np.full((64, 64, 3), 200, np.uint8)):
         assert len(candidates(to_gray(flat)).boxes) == 0
@@ -69,10 +70,11 @@ def test_weights_round_trip_and_bad_files_give_one_line_errors(tmp_path):
         LevelSetDetector(loaded, threshold=1.5)
 
 
-def test_shipped_scorer_finds_the_known_lumens_of_a_synthetic_frame():
+@pytest.mark.parametrize("mask", [None, "round", "octagon"])
+def test_shipped_scorer_finds_the_known_lumens_of_a_synthetic_frame(mask):
     detector = LevelSetDetector(DEFAULT_WEIGHTS)
     for seed in range(3):
-        frame, truth = synthetic_frame(lumens=CARINA, seed=seed)
+        frame, truth = synthetic_frame(lumens=CARINA, seed=seed, mask=mask)
         boxes = detector(frame)
         assert count_matches(boxes, truth, 0.3) == 2, (seed, boxes, truth)
 
