@@ -49,6 +49,17 @@ comes back), test04 and test07 a few points each; B1 and B3 gain (83.0 -> 84.1, 
 closed loop was not run with it. So :class:`~localization.pipeline.BronchoTop` keeps the paper's
 K-means detector until the downstream modules are checked (and if need be re-tuned on the training
 sequences) with these boxes.
+
+The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
+inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
+ground truth (:mod:`envs.groundtruth`: surface deeper than 2.5 times the median depth, at least 0.2 % of
+the frame) leaves out, since only a sliver of it reaches that depth; module B labels it TriRUL and so
+the central lumen BI. Trained on that ground truth, the scorer drops such orifices, the central lumen
+stays unlabelled and BI's entry is never read. Replaying the 7 test sequences with the segmentation
+render (every fourth frame; a scratch script), 224 of the K-means detector's 234 detections that match
+no ground-truth box lie mostly on a child branch's subtree, and 37 of them on a child that has no
+ground-truth box in that frame: orifices the ground truth misses. Counting those as lumens would move
+the K-means detector from 87.3 / 85.8 % to about 89.3 / 86.0 % on those frames.
 """
 
 from __future__ import annotations
