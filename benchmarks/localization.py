@@ -41,7 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from localization.evaluate import DETECTORS, make_detector
+from localization.detectors import DETECTORS, make_detector
 
 DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "localization.json"
 TARGET_MS = 3.0
@@ -144,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         frames = recorded_frames(args.data, args.frames) if args.data else synthetic_frames(args.frames)
         detector = make_detector(args.detector)
-    except ValueError as exc:  # SequenceError, InputError
+    except ValueError as exc:  # SequenceError, a bad detector
         print(f"error: {exc}", file=sys.stderr)
         return 2
     tree = AirwayTree.load()

@@ -1,11 +1,12 @@
 """Command line: detect lumens in image files with BronchoTop's module-A detector.
 
-    python -m localization.detect IMAGE [IMAGE ...]
+    python -m localization.detect IMAGE [IMAGE ...] [--detector kmeans|levelset]
 
 Prints one JSON object mapping each file name, as given, to its lumen boxes ``[x0, y0, x1, y1]`` in
 that image's pixels (half-open, largest lumen first). Any image size; black round or octagonal masks
 are recognised and never reported as lumens. An unreadable or missing file is reported on stderr, one
-line each, and the exit status is 2 with nothing printed on stdout.
+line each, and the exit status is 2 with nothing printed on stdout. ``--detector levelset`` uses the
+learned level-set detector (:mod:`localization.level_sets`) instead of the paper's K-means one.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from localization.detection import LumenDetector
+from localization.detectors import DETECTORS, make_detector
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
@@ -45,6 +46,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         epilog="Exit status: 0 on success, 2 if an image cannot be read (nothing is printed on stdout then).",
     )
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...; any size)")
+    parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
+                        help="kmeans (default): the paper's darkest K-means cluster; levelset: learned level-set "
+                        "components (localization.level_sets)")
     parser.add_argument("--indent", type=int, default=None, help="indent the JSON by this many spaces")
     args = parser.parse_args(argv)
 
@@ -59,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for message in errors:
             print(f"error: {message}", file=sys.stderr)
         return 2
-    detector = LumenDetector()
+    detector = make_detector(args.detector)
     result = {
         name: [[round(v) for v in box] for box in detector(image)] for name, image in images.items()
     }

@@ -60,7 +60,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from localization.baselines import RULES, tracking_baseline
-from localization.detection import LumenDetector
+from localization.detectors import DETECTORS, make_detector
 from localization.pipeline import BronchoTop
 from localization.sequences import Recording, SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
@@ -145,24 +145,6 @@ def _weights_path(given: Path | None, default: Path, method: str, skipped: dict[
     return None
 
 
-DETECTORS = ("kmeans", "levelset")
-
-
-def make_detector(name: str, weights: Path | None = None) -> Detector:
-    """Module A's detector by name (:data:`DETECTORS`); ``weights`` only for ``levelset``."""
-    if name == "kmeans":
-        if weights is not None:
-            raise InputError("--detector-weights is for --detector levelset")
-        return LumenDetector()
-    from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector
-
-    path = weights if weights is not None else DEFAULT_WEIGHTS
-    try:
-        return LevelSetDetector(path)
-    except (FileNotFoundError, ValueError) as exc:
-        raise InputError(str(exc)) from None
-
-
 def _load(make: Callable[[], Any], path: Path) -> Any:
     try:
         return make()
@@ -239,7 +221,7 @@ class SequenceResult:
 
 
 def evaluate_recording(
-    rec: Recording, localizers: dict[str, Localizer], detector: LumenDetector | None,
+    rec: Recording, localizers: dict[str, Localizer], detector: Detector | None,
     progress: Callable[[], None] | None = None,
 ) -> SequenceResult:
     """Run every localizer over ``rec`` (reset first) and the detector over its annotated frames."""
@@ -467,7 +449,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if rec.name in names and (args.plots or args.predictions):
                 raise InputError(f"two sequences named {rec.name} ({names[rec.name]}, {rec.path}): output files would clash")
             names[rec.name] = rec.path
-        detector = make_detector(args.detector, args.detector_weights)
+        try:
+            detector = make_detector(args.detector, args.detector_weights)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
         localizers, skipped = build_localizers(methods, tree, args.siamese_weights, args.cnn_weights, detector)
         if not localizers:
             raise InputError("no method can run: " + "; ".join(f"{m} {why}" for m, why in skipped.items()))

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from localization.synthetic import synthetic_frame
 from localization.tracking import iou_matrix
@@ -28,11 +29,12 @@ def write_png(path: Path, rgb: np.ndarray) -> str:
     return str(path)
 
 
-def test_prints_boxes_of_each_image_in_its_own_pixels(tmp_path):
+@pytest.mark.parametrize("detector", ["kmeans", "levelset"])
+def test_prints_boxes_of_each_image_in_its_own_pixels(tmp_path, detector):
     small, small_truth = synthetic_frame(256, 256)
     large, large_truth = synthetic_frame(800, 600, mask="octagon", seed=2)
     a, b = write_png(tmp_path / "a.png", small), write_png(tmp_path / "b.png", large)
-    result = detect(a, b)
+    result = detect(a, b, "--detector", detector)
     assert result.returncode == 0, result.stderr
     out = json.loads(result.stdout)
     assert list(out) == [a, b]

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from localization import evaluate
+from localization.detectors import make_detector
 from localization.evaluate import count_matches, main
 from localization.sequences import SequenceError, find_sequences, load_recording, write_recording
 from localization.synthetic import CARINA, synthetic_frame, warp, warp_box
@@ -257,6 +258,6 @@ def test_levelset_detector_serves_the_localizers_and_the_detection_table(dataset
     assert code == 0 and report["detector"] == "levelset"
     # The synthetic descent's lumens are plain dark ellipses: both detectors find nearly all of them.
     assert report["detection"]["iou"]["0.3"]["recall"] > 0.9
-    detector = evaluate.make_detector("levelset")
+    detector = make_detector("levelset")
     built, _ = evaluate.build_localizers(["BT", "B1"], tree, detector=detector)
     assert built["BT"].detector is detector and built["B1"].detector is detector

@@ -1,0 +1,32 @@
+"""Module A's detectors by name, for the command lines: ``kmeans`` (the paper's) and ``levelset`` (learned)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from localization.detection import LumenDetector
+from localization.types import Detector
+
+DETECTORS = ("kmeans", "levelset")
+"""``kmeans``: :class:`~localization.detection.LumenDetector`, BronchoTop's default; ``levelset``:
+:class:`~localization.level_sets.LevelSetDetector`."""
+
+
+def make_detector(name: str, weights: str | Path | None = None) -> Detector:
+    """The detector called ``name``; ``weights`` (a lumen scorer ``.npz``) only for ``levelset``.
+
+    Raises ValueError, one line, for an unknown name, weights given to ``kmeans``, or a missing or
+    unreadable weights file.
+    """
+    if name not in DETECTORS:
+        raise ValueError(f"unknown detector {name!r}; valid: {', '.join(DETECTORS)}")
+    if name == "kmeans":
+        if weights is not None:
+            raise ValueError("--detector-weights is for --detector levelset")
+        return LumenDetector()
+    from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector
+
+    try:
+        return LevelSetDetector(weights if weights is not None else DEFAULT_WEIGHTS)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
