@@ -59,7 +59,13 @@ stays unlabelled and BI's entry is never read. Replaying the 7 test sequences wi
 render (every fourth frame; a scratch script), 224 of the K-means detector's 234 detections that match
 no ground-truth box lie mostly on a child branch's subtree, and 37 of them on a child that has no
 ground-truth box in that frame: orifices the ground truth misses. Counting those as lumens would move
-the K-means detector from 87.3 / 85.8 % to about 89.3 / 86.0 % on those frames.
+the K-means detector from 87.3 / 85.8 % to about 89.3 / 86.0 % on those frames. Tried (scratch, every
+second frame of every benchmark and switch sequence replayed): a ground truth that also boxes, for each
+child of the camera's branch without a lumen, its subtree's pixels deeper than 1.5 times the median
+depth (outside the other lumens' boxes), which added 4.6 % more boxes on the test sequences (the right upper lobe's orifice
+above among them). Against it the K-means detector read 88.0 / 82.9 % on the test sequences, this
+detector retrained on it 88.0 / 88.3 %, and the localizer with the retrained one BT / BT+D 91.0 / 90.0
+% (test02 back to 94 %, but test07, RLL7, down to 67 %): no better, so the ground truth was left as it is.
 """
 
 from __future__ import annotations
