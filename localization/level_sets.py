@@ -62,8 +62,8 @@ ground-truth box in that frame: orifices the ground truth misses. Counting those
 the K-means detector from 87.3 / 85.8 % to about 89.3 / 86.0 % on those frames. Tried (scratch, every
 second frame of every benchmark and switch sequence replayed): a ground truth that also boxes, for each
 child of the camera's branch without a lumen, its subtree's pixels deeper than 1.5 times the median
-depth (outside the other lumens' boxes), which added 4.6 % more boxes on the test sequences (the right upper lobe's orifice
-above among them). Against it the K-means detector read 88.0 / 82.9 % on the test sequences, this
+depth (outside the other lumens' boxes), which added 4.6 % more boxes on the test sequences (the right
+upper lobe's orifice above among them). Against it the K-means detector read 88.0 / 82.9 % on the test sequences, this
 detector retrained on it 88.0 / 88.3 %, and the localizer with the retrained one BT / BT+D 91.0 / 90.0
 % (test02 back to 94 %, but test07, RLL7, down to 67 %): no better, so the ground truth was left as it is.
 """
