@@ -43,7 +43,7 @@ learned parameters, and anatomies 21-26, among the PPO training anatomies, were 
 Held out, on 21-26 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches
 76.2 % of the 14 targets, against 97.9, 95.7 and 95.0 % on 101-110 at seeds 0, 1, 2; on the
 validation anatomies 51-60, held out for it too, 91.4 % (``--anatomies 51-60``); on anatomies 111-120,
-first run on 2026-12-18, 93.6 % at seed 0 (LB4+5 and RB4+5 6 of 10 each). Before module C's
+first run on 2026-12-18, 93.6 and 91.4 % at seeds 0 and 1 (RB4+5 11 of 20, LB4+5 14). Before module C's
 ``rise_retraction`` and module B's lost-label check these were 75.0 % on 21-26, 96.4, 90.0 and 97.9
 % on 101-110 and 86.4 % on 51-60; before module C read sustained retractions and stopped reading a
 lone lumen at the image edge as an entry (:mod:`localization.bayes`), 65.5 % on 21-26 and 91.4 % on

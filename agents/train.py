@@ -39,7 +39,8 @@ scripted policy there (91.4 %, SPL 0.82); seeds 3 and 4, run to size the noise, 
 (``split_merges``, :mod:`localization.tracking`; written from this ensemble's failures on 101-110), the
 same weights reach 95.7, 97.1, 95.0 % there at seeds 0, 1, 2 (403 of 420, SPL 0.84, 0.84, 0.83), and,
 held out from the rule, 95.0 and 95.7 % at seeds 3 and 4 (SPL 0.82, 0.84), 93.6 % on 51-60 (131 of 140,
-SPL 0.83) and 90.7 % (127 of 140, SPL 0.795) on anatomies 111-120, first run on 2026-12-18.
+SPL 0.83) and 90.7 / 87.1 % (127 / 122 of 140, SPL 0.795 / 0.78) at seeds 0 / 1 on anatomies 111-120,
+first run on 2026-12-18.
 
 Why an ensemble: single clones vary a lot. With the same code and settings, clones of other
 demonstrations reached 80.7, 88.6 and 90.7 % on 101-110, and the same command run twice gave different
