@@ -43,7 +43,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "cluster, connected components) and print their boxes as JSON: "
             '{"FILE": [[x0, y0, x1, y1], ...], ...} in pixels of each image.'
         ),
-        epilog="Exit status: 0 on success, 2 if an image cannot be read (nothing is printed on stdout then).",
+        epilog="Exit status: 0 on success, 2 if an image or the detector's weights cannot be read (nothing is printed "
+        "on stdout then).",
     )
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...; any size)")
     parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
@@ -54,6 +55,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     images: dict[str, np.ndarray] = {}
     errors = []
+    try:
+        detector = make_detector(args.detector)
+    except ValueError as exc:  # the level-set scorer's weights missing or unreadable
+        errors.append(str(exc))
     for name in args.images:
         try:
             images[name] = read_rgb(name)
@@ -63,7 +68,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         for message in errors:
             print(f"error: {message}", file=sys.stderr)
         return 2
-    detector = make_detector(args.detector)
     result = {
         name: [[round(v) for v in box] for box in detector(image)] for name, image in images.items()
     }

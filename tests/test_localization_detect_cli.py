@@ -68,3 +68,14 @@ def test_missing_or_unreadable_file_exits_2_with_one_line(tmp_path):
 def test_help():
     result = detect("--help")
     assert result.returncode == 0 and "JSON" in result.stdout and "IMAGE" in result.stdout
+
+
+def test_missing_scorer_weights_exit_2_with_one_line(tmp_path, monkeypatch, capsys):
+    from localization import level_sets
+    from localization.detect import main
+
+    monkeypatch.setattr(level_sets, "DEFAULT_WEIGHTS", tmp_path / "none.npz")
+    path = write_png(tmp_path / "a.png", synthetic_frame()[0])
+    assert main([path, "--detector", "levelset"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.strip().splitlines() == [err.strip()] and "none.npz: no lumen scorer weights" in err
