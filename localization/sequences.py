@@ -63,6 +63,11 @@ class Recording:
     def __len__(self) -> int:
         return len(self.frame_indices)
 
+    @property
+    def is_test(self) -> bool:
+        """Whether ``meta.json`` marks it as a test-split sequence (training commands refuse those)."""
+        return self.meta is not None and self.meta.get("split") == "test"
+
     def frames(self) -> Iterator[np.ndarray]:
         """The RGB uint8 frames in index order, decoded one at a time."""
         for path in self.frame_files:

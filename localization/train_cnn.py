@@ -235,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--size must be at least 16, --stride and --threads at least 1")
         recordings = [load_recording(d, tree) for d in find_sequences(args.data)]
         for rec in recordings:
-            if rec.meta is not None and rec.meta.get("split") == "test":
+            if rec.is_test:
                 raise ValueError(f"{rec.path}: a test-split sequence (meta.json); train B4 on training sequences only")
         masks = [validation_blocks(len(range(0, len(r), args.stride)), args.val_block, args.val_fraction)
                  for r in recordings]

@@ -62,7 +62,7 @@ def collect(paths: Sequence[str | Path], every: int, options: Mapping[str, float
     folders = find_sequences(paths)
     for folder in tqdm(folders, unit="sequence", file=sys.stderr, disable=not progress):
         rec = load_recording(folder, tree)
-        if rec.meta is not None and rec.meta.get("split") == "test":
+        if rec.is_test:
             raise SequenceError(f"{folder}: a test sequence; the scorer trains on training sequences only")
         if rec.lumens is None:
             continue

@@ -69,7 +69,7 @@ def load_sequences(paths: Iterable[str | Path], tree: AirwayTree | None = None, 
     out = []
     for folder in find_sequences(paths):
         rec = load_recording(folder, tree)
-        if not allow_test and rec.meta is not None and rec.meta.get("split") == "test":
+        if not allow_test and rec.is_test:
             raise ValueError(f"{folder}: a test sequence; tuning uses training sequences only")
         out.append(LoadedSequence(rec.name, list(rec.frames()), rec.labels, rec.lumens, rec.frame_indices, rec.meta))
     if not out:
