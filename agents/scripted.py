@@ -54,8 +54,13 @@ searching for a lost wanted lumen where it was last seen relative to the others 
 as well as left or right), bending there while backing off slowly (90.0 %) or holding the insertion
 (88.6 %), or creeping on as now (22 against 21 of the 42 episodes to the seven hardest targets on
 21-26); ``min_advance`` 0.2 (85.0 %); after them, ``retreat_frames`` 25 so that the stuck back-off
-stays below module C's ``retract_run`` (135 of 140 as with 40, 61 against 63 of 84 on 21-26). Each
-fixed the episode it was written for and broke others.
+stays below module C's ``retract_run`` (135 of 140 as with 40, 61 against 63 of 84 on 21-26); in
+session 18, looking for the out-of-view lumen in the direction the tree file gives from the lumens in
+view (both image axes, from the nominal azimuths at their fork) instead of left or right of them, for
+the case of anatomy 119 to LB4+5 (the tip at TriLUL facing LB3, LB4+5 below it): on 111-120 LB4+5 went
+from 6 to 9 of 10 but the right side lost seven episodes (anatomies 112 and 116: the search at RMB and
+BI now bends down or up as well), 127 against 131 of 140. Each fixed the episode it was written for
+and broke others.
 """
 
 from __future__ import annotations

@@ -97,6 +97,24 @@ Tried and not kept (replayed on the recorded sequences, then in closed loop on t
   three of them to LB9+10; not analysed). With a window of 5 frames and lost tracks allowed to split,
   a lumen detected again with a smaller core box was split from its own lost track (RMB relabelled
   TriRUL at TRA on a switch sequence).
+* **A split clears the label; the side openings as labels; positions scaled by angle** (session 18,
+  scripted policy; development on anatomies 27-50, targets RB4+5 and LB4+5, ``--targets RB4+5,LB4+5``,
+  where the unchanged code reaches 32 of 48). The case, anatomies 30, 38, 41 to RB4+5: from BI the
+  lower lobe's way on and the middle lobe's orifice are one dark blob (one box round both), and RB6's
+  orifice shows at the bottom edge of the view (it is in view there, whatever the recorded ground truth
+  says). Two lumens, so the blob is labelled: RB5 and the bottom one TriRLL (the layout with both
+  children expanded, since no layout without RB6 puts a lumen below the other two); when the blob
+  splits, its track and label follow the lower lobe's piece, and the scope goes into RLL7 on "RB5".
+  (1) A lumen confirmed out of a box a labelled, active track had in the last 5 frames, mostly apart
+  from that track's box now, clears that track's label (tracker option, module B then labels both
+  pieces afresh): 35 of 48 (RB4+5 15, LB4+5 20); full targets, 51-60 129 of 140 (128 without), 111-120
+  131 (131), 101-110 at seed 0 136 (137), PPO on 111-120 126 (127). RB4+5 gains 2-3 per set, and
+  others are lost where a right label is cleared (anatomy 113 to LB9+10: LLB6's lumen resolving into
+  its orifices took TriLUL's labels LB1+2 and LB3). (2) With (1), RB6 and LB6 as labels too
+  (``MAX_SEGMENTAL_ANGLE_DEG`` 90): 38 of 48, but 51-60 125 of 140 (TriRLL and RB9+10 stuck in RLL7: the
+  lower lobe's lumen took RB6's label, whose nominal place is below-right of RLL7's). (3) Each label's
+  offset from the centre of the view in proportion to the angle its branch leaves at (RLL7 at 15
+  degrees near the centre, RB6 at 70 far out), with (1), and with or without (2): 32 and 34 of 48.
 """
 
 from __future__ import annotations
@@ -111,7 +129,9 @@ from localization.types import Track
 
 # Segmental branches leaving their parent more steeply than this open on the side wall and show as a
 # lumen only when the tip turns to them: on the recorded sequences' ground truth, RB6 and LB6 (70 deg)
-# are never in view from BI and LMB, where TriRUL (60 deg) is seen from RMB. They take no label.
+# are never in view from BI and LMB, where TriRUL (60 deg) is seen from RMB. They take no label. (The
+# ground truth leaves out orifices seen obliquely: in closed loop RB6 does show at the bottom edge of the
+# view from BI on some anatomies, e.g. 30 and 38; labelling it was tried, see the module docstring.)
 MAX_SEGMENTAL_ANGLE_DEG = 65.0
 
 # Two labelled lumens must lie the way the tree file puts their labels, within this angle: the
