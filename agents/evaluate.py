@@ -22,7 +22,7 @@ import argparse
 import json
 import multiprocessing
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -48,6 +48,7 @@ class Settings:
     seed: int
     breathing: float = 0.0  # mm, envs/breathing.py
     appearance: str = "none"  # level (or level:factors), envs/appearance.py
+    detector: str = "kmeans"  # the localizer's module A, localization/detectors.py
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ class EpisodeRunner:
             self.close()
             self._env = BronchoscopyEnv(episode.target, anatomy=episode.anatomy,
                                         observation=episode_observation(s.policy, s.localize),
-                                        breathing=s.breathing, appearance=s.appearance)
+                                        breathing=s.breathing, appearance=s.appearance, detector=s.detector)
             self._anatomy = episode.anatomy
         self._env.set_target(episode.target)
         policy = make_policy(s.policy, self._env, seed=s.seed, ppo_path=Path(s.ppo) if s.ppo else None)
@@ -220,14 +221,16 @@ def main(argv: list[str] | None = None) -> int:
     except argparse.ArgumentTypeError as exc:
         return fail(f"--appearance: {exc}")
     settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed,
-                        float(args.breathing), args.appearance)
+                        float(args.breathing), args.appearance, args.detector)
     json_path = args.json or Path("runs") / f"evaluate_{args.policy}.json"
     wanted = [Episode(a, t) for a in anatomies for t in targets]
     rows: list[dict[str, Any]] = []
     if args.resume and json_path.is_file():
         try:
             previous = json.loads(json_path.read_text(encoding="utf-8"))
-            differ = [f.name for f in fields(Settings) if previous.get(f.name) != getattr(settings, f.name)]
+            # a file written before a setting existed ran with that setting's default
+            differ = [f.name for f in fields(Settings)
+                      if previous.get(f.name, None if f.default is MISSING else f.default) != getattr(settings, f.name)]
             old_rows = previous["episodes"]
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             return fail(f"cannot resume from {json_path}: not an evaluation file ({exc})")
@@ -274,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     bar.close()
     doc = report(settings, anatomies, targets, rows)
     write_json(json_path, doc)
-    print(f"{args.policy} on anatomies {', '.join(map(str, anatomies))}, max {args.max_steps} steps, seed {args.seed}")
+    print(f"{args.policy} on anatomies {', '.join(map(str, anatomies))}, max {args.max_steps} steps, seed {args.seed}"
+          f"{'' if args.detector == 'kmeans' else f', detector {args.detector}'}")
     print(format_table(doc))
     print(f"results: {json_path}")
     return 0

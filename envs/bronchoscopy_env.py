@@ -84,7 +84,9 @@ class BronchoscopyEnv(gym.Env):
     ``breathing`` (airway motion: amplitude in mm at the deepest airway, or an
     :class:`envs.breathing.BreathingConfig`; default 0 = still; the cycle's start is drawn at reset),
     ``appearance`` (randomized light, optics, sensor and mucosa: "none", "mild", "strong", "LEVEL:FACTOR,..."
-    or an :class:`envs.appearance.AppearanceConfig`; drawn at reset; default "none" = the nominal frames).
+    or an :class:`envs.appearance.AppearanceConfig`; drawn at reset; default "none" = the nominal frames),
+    ``detector`` (module A of the topological observation's localizer, :mod:`localization.detectors`:
+    "kmeans", the paper's and the default, or "levelset", the learned one with its shipped weights).
 
     ## Version history
     - v0: first release (default observation ``topological``).
@@ -104,7 +106,12 @@ class BronchoscopyEnv(gym.Env):
         tree: AirwayTree | None = None,
         breathing: float | BreathingConfig = 0.0,
         appearance: str | AppearanceConfig = "none",
+        detector: str = "kmeans",
     ) -> None:
+        from localization.detectors import DETECTORS
+
+        if detector not in DETECTORS:
+            raise ValueError(f"unknown detector {detector!r}; valid: {', '.join(DETECTORS)}")
         self.tree = tree or AirwayTree.load()
         self.target = self.tree.resolve_target(target)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -129,7 +136,7 @@ class BronchoscopyEnv(gym.Env):
         if self.frame_skip < 1:
             raise ValueError(f"frame_skip must be >= 1, got {frame_skip!r}")
         self.dt = self.frame_skip * self.model.opt.timestep
-        self._obs = make_observation(observation, ObservationContext(*self.image_size, self.tree, lambda: self.target))
+        self._obs = make_observation(observation, ObservationContext(*self.image_size, self.tree, lambda: self.target, detector))
         self.observation_mode = observation
         self.observation_space = self._obs.space
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)

@@ -50,6 +50,7 @@ class ObservationContext:
     width: int
     tree: AirwayTree
     target: Callable[[], str]
+    detector: str = "kmeans"  # module A of the topological observation's localizer, localization.detectors
 
 
 class ImageObservation:
@@ -132,9 +133,10 @@ class TopologicalObservation:
 
     def reset(self) -> None:
         if self._localizer is None:
+            from localization.detectors import make_detector
             from localization.pipeline import BronchoTop
 
-            self._localizer = BronchoTop(self.ctx.tree)
+            self._localizer = BronchoTop(self.ctx.tree, detector=make_detector(self.ctx.detector))
         self._localizer.reset()
 
     def build(self, frame: np.ndarray | None, state: ScopeState) -> dict[str, object]:

@@ -23,6 +23,7 @@ from envs.anatomy.registry import anatomy_arg
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
+from localization.detectors import DETECTORS
 
 # Per-step lists in a summary: kept in envs.run's JSON, dropped from agents.evaluate's per-episode rows.
 PER_STEP_KEYS = ("tip_positions", "true_nodes", "estimated_nodes", "wall_forces")
@@ -50,13 +51,17 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def add_policy_arguments(p: argparse.ArgumentParser) -> None:
-    """``--policy``, ``--ppo`` and ``--localize``: how every episode command line chooses its driver."""
+    """``--policy``, ``--ppo``, ``--localize`` and ``--detector``: how every episode command line chooses its
+    driver and the localizer it reads."""
     p.add_argument("--policy", default="scripted", choices=POLICIES,
                    help="scripted (default): steers by the localizer's estimate; ppo: trained policy on the same "
                         "observation; oracle: privileged centerline follower; random: uniform actions")
     p.add_argument("--ppo", type=Path, default=DEFAULT_PPO, help=f"PPO policy file for --policy ppo, default {DEFAULT_PPO}")
     p.add_argument("--localize", action="store_true",
                    help="run the localizer with the oracle or random policy too (they ignore it), to measure its accuracy")
+    p.add_argument("--detector", default="kmeans", choices=DETECTORS,
+                   help="the localizer's lumen detector (module A): kmeans (default, the paper's) or levelset "
+                        "(learned, localization/level_sets.py)")
 
 
 def episode_observation(policy: str, localize: bool) -> str:
@@ -160,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path = args.json or Path("runs") / f"{stem}.json"
     env = BronchoscopyEnv(target, anatomy=args.anatomy, observation=episode_observation(args.policy, args.localize),
                           image_size=args.image_size, render_mode="rgb_array", tree=tree, appearance=args.appearance,
+                          detector=args.detector,
                           breathing=args.breathing)
     try:
         policy = make_policy(args.policy, env, seed=args.seed, ppo_path=args.ppo)
@@ -183,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = run_episode(env, policy, args.seed, args.max_steps, on_step)
     bar.close()
     env.close()
-    summary.update({"anatomy": args.anatomy, "seed": args.seed, "policy": args.policy, "video": str(video_path)})
+    summary.update({"anatomy": args.anatomy, "seed": args.seed, "policy": args.policy, "detector": args.detector,
+                    "video": str(video_path)})
     write_json(json_path, summary)
     verdict = "reached" if summary["success"] else "did not reach"
     accuracy = summary["localization_accuracy"]

@@ -46,11 +46,12 @@ filter constants were tuned on the K-means detector's boxes, loses with it: BT /
 89.0 % against 94.8 / 95.0 %, nearly all in one sequence (test02, RB4+5: 94.8 -> 64.2 % for BT+D: at
 the main carina the scope entering RMB was read as entering LMB, and a forward-only sequence never
 comes back), test04 and test07 a few points each; B1 and B3 gain (83.0 -> 84.1, 81.1 -> 81.8). In
-closed loop (session 18, the environment's localizer built with this detector in a scratch copy; the
-scripted policy on anatomies 27-50 to RB4+5 and LB4+5) 32 of 48, as with the K-means detector, with
-other failures: the lower lobe's way on and the middle lobe's orifice seen from BI, one K-means box,
-are two boxes here (no wrong turn into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the
-mechanism below. So :class:`~localization.pipeline.BronchoTop` keeps the paper's
+closed loop (``python -m agents.evaluate --policy scripted --detector levelset``, session 18): on the
+validation anatomies 51-60 118 of 140 (84.3 %, SPL 0.81; 128 with K-means), the right lung losing
+(RLL7, RB4+5, TriRLL, RB9+10 4 failures each, BI 3) and some right-side episodes that K-means loses won;
+on anatomies 27-50 to RB4+5 and LB4+5 32 of 48, as with K-means, with other failures: the lower lobe's
+way on and the middle lobe's orifice seen from BI, one K-means box, are two boxes here (no wrong turn
+into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the mechanism below. So :class:`~localization.pipeline.BronchoTop` keeps the paper's
 K-means detector until the downstream modules are checked (and if need be re-tuned on the training
 sequences) with these boxes.
 

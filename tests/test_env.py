@@ -214,3 +214,32 @@ def test_culling_leaves_the_frame_unchanged(probe) -> None:
     reference = full.render(data)
     full.close()
     assert np.abs(frame.astype(int) - reference.astype(int)).mean() < 1.0
+
+
+def test_topological_observation_localizes_with_the_chosen_detector() -> None:
+    """``detector="levelset"``: the observation's estimates are those of BronchoTop with that detector on the
+    same frames, and not those of the default K-means one."""
+    from localization.detectors import make_detector
+    from localization.pipeline import BronchoTop
+
+    env = BronchoscopyEnv("LB4+5", detector="levelset", render_mode="rgb_array")
+    env.reset(seed=0)
+    frames, seen = [env.render()], [env.estimate.tracks]
+    for _ in range(80):
+        env.step(np.array([0.8, 0.0, 0.0, 0.0], dtype=np.float32))
+        frames.append(env.render())
+        seen.append(env.estimate.tracks)
+    env.close()
+
+    def replay(name: str) -> list:
+        localizer = BronchoTop(detector=make_detector(name))
+        localizer.reset()
+        return [localizer.update(f).tracks for f in frames]
+
+    assert any(seen) and replay("levelset") == seen
+    assert replay("kmeans") != seen
+
+
+def test_unknown_detector_lists_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match="unknown detector 'otsu'; valid: kmeans, levelset"):
+        BronchoscopyEnv("LB4+5", detector="otsu")

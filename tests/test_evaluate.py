@@ -36,6 +36,12 @@ def test_oracle_evaluation_prints_a_table_and_writes_json(tmp_path) -> None:
     assert json.loads(path.read_text())["episodes"] == doc["episodes"]
     other = _evaluate(*args, "--resume", "--seed", "1")
     assert other.returncode == 2 and "--seed" in other.stderr
+    assert doc["detector"] == "kmeans"
+    levelset = _evaluate(*args, "--resume", "--detector", "levelset")
+    assert levelset.returncode == 2 and "--detector" in levelset.stderr
+    older = {k: v for k, v in doc.items() if k != "detector"}  # a file from before --detector ran with K-means
+    path.write_text(json.dumps(older))
+    assert _evaluate(*args, "--resume").returncode == 0
 
 
 def test_training_anatomy_is_refused_for_ppo(tmp_path) -> None:

@@ -42,7 +42,7 @@ def test_scripted_run_scores_localization(tmp_path) -> None:
     out = _run("--target", "LB4+5", "--max-steps", "30", "--video", str(video), "--json", str(summary), "--no-progress")
     assert out.returncode in (0, 1), out.stderr
     data = json.loads(summary.read_text())
-    assert data["policy"] == "scripted"
+    assert data["policy"] == "scripted" and data["detector"] == "kmeans"
     assert len(data["estimated_nodes"]) == data["steps"] + 1
     assert set(data["estimated_nodes"]) <= set(AirwayTree.load().nodes)
     assert 0.0 <= data["localization_accuracy"] <= 1.0
