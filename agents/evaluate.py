@@ -33,6 +33,7 @@ from envs.appearance import APPEARANCE_HELP, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
 from envs.run import PER_STEP_KEYS, add_policy_arguments, episode_observation, run_episode
+from localization.detectors import make_detector
 
 EVAL_ANATOMIES = tuple(range(101, 111))
 
@@ -220,6 +221,10 @@ def main(argv: list[str] | None = None) -> int:
         appearance_arg(args.appearance)
     except argparse.ArgumentTypeError as exc:
         return fail(f"--appearance: {exc}")
+    try:
+        make_detector(args.detector)  # the level-set weights are there and readable
+    except ValueError as exc:
+        return fail(f"--detector {args.detector}: {exc}")
     settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed,
                         float(args.breathing), args.appearance, args.detector)
     json_path = args.json or Path("runs") / f"evaluate_{args.policy}.json"

@@ -23,7 +23,7 @@ from envs.anatomy.registry import anatomy_arg
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
-from localization.detectors import DETECTORS
+from localization.detectors import DETECTORS, make_detector
 
 # Per-step lists in a summary: kept in envs.run's JSON, dropped from agents.evaluate's per-episode rows.
 PER_STEP_KEYS = ("tip_positions", "true_nodes", "estimated_nodes", "wall_forces")
@@ -155,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
         if value < low:
             print(f"error: {name} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    try:
+        make_detector(args.detector)  # the level-set weights are there and readable
+    except ValueError as exc:
+        print(f"error: --detector {args.detector}: {exc}", file=sys.stderr)
+        return 2
 
     from tqdm import tqdm
 

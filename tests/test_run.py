@@ -71,3 +71,15 @@ def test_unreached_target_exits_1(tmp_path) -> None:
     assert out.returncode == 1
     data = json.loads((tmp_path / "r.json").read_text())
     assert data["success"] is False and data["spl"] == 0.0 and data["shortest_path"] is None
+
+
+def test_missing_level_set_weights_exit_2_in_one_line(tmp_path, monkeypatch, capsys) -> None:
+    import localization.level_sets as level_sets
+    from envs.run import main
+
+    monkeypatch.setattr(level_sets, "DEFAULT_WEIGHTS", tmp_path / "none.npz")
+    code = main(["--target", "RMB", "--detector", "levelset", "--json", str(tmp_path / "x.json"),
+                 "--video", str(tmp_path / "x.mp4"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "none.npz" in err and "--detector levelset" in err and err.strip().count("\n") == 0
+    assert not list(tmp_path.glob("x.*"))
