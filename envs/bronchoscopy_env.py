@@ -108,10 +108,9 @@ class BronchoscopyEnv(gym.Env):
         appearance: str | AppearanceConfig = "none",
         detector: str = "kmeans",
     ) -> None:
-        from localization.detectors import DETECTORS
+        from localization.detectors import check_detector
 
-        if detector not in DETECTORS:
-            raise ValueError(f"unknown detector {detector!r}; valid: {', '.join(DETECTORS)}")
+        check_detector(detector)  # built at the first reset, by the topological observation
         self.tree = tree or AirwayTree.load()
         self.target = self.tree.resolve_target(target)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

@@ -12,15 +12,20 @@ DETECTORS = ("kmeans", "levelset")
 :class:`~localization.level_sets.LevelSetDetector`."""
 
 
+def check_detector(name: str) -> str:
+    """``name`` if it is one of :data:`DETECTORS`, else a one-line ValueError listing them (no weights are read)."""
+    if name not in DETECTORS:
+        raise ValueError(f"unknown detector {name!r}; valid: {', '.join(DETECTORS)}")
+    return name
+
+
 def make_detector(name: str, weights: str | Path | None = None) -> Detector:
     """The detector called ``name``; ``weights`` (a lumen scorer ``.npz``) only for ``levelset``.
 
     Raises ValueError, one line, for an unknown name, weights given to ``kmeans``, or a missing or
     unreadable weights file.
     """
-    if name not in DETECTORS:
-        raise ValueError(f"unknown detector {name!r}; valid: {', '.join(DETECTORS)}")
-    if name == "kmeans":
+    if check_detector(name) == "kmeans":
         if weights is not None:
             raise ValueError("--detector-weights is for --detector levelset")
         return LumenDetector()

@@ -51,9 +51,9 @@ validation anatomies 51-60 118 of 140 (84.3 %, SPL 0.81; 128 with K-means), the 
 (RLL7, RB4+5, TriRLL, RB9+10 4 failures each, BI 3) and some right-side episodes that K-means loses won;
 on anatomies 27-50 to RB4+5 and LB4+5 32 of 48, as with K-means, with other failures: the lower lobe's
 way on and the middle lobe's orifice seen from BI, one K-means box, are two boxes here (no wrong turn
-into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the mechanism below. So :class:`~localization.pipeline.BronchoTop` keeps the paper's
-K-means detector until the downstream modules are checked (and if need be re-tuned on the training
-sequences) with these boxes.
+into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the mechanism below. So
+:class:`~localization.pipeline.BronchoTop` keeps the paper's K-means detector until the downstream
+modules are checked (and if need be re-tuned on the training sequences) with these boxes.
 
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
