@@ -25,15 +25,25 @@ def temp_beside(path: Path, suffix: str) -> Path:
     return Path(tmp)
 
 
-def write_json(path: str | Path, data: Any) -> None:
-    """Write ``data`` as indented JSON to ``path`` atomically."""
+def write_text(path: str | Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
     dest = Path(path)
-    tmp = temp_beside(dest, ".json")
+    tmp = temp_beside(dest, dest.suffix or ".txt")
     try:
-        tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, dest)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write ``data`` as indented JSON to ``path`` atomically."""
+    write_text(path, json.dumps(data, indent=2) + "\n")
+
+
+def write_jsonl(path: str | Path, records: list[Any]) -> None:
+    """Write ``records`` as JSON Lines (one compact JSON object per line) to ``path`` atomically."""
+    write_text(path, "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records))
 
 
 class VideoWriter:

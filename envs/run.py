@@ -3,7 +3,8 @@
 Drives the scope with a policy (the scripted one by default, which steers by the BronchoTop localizer's
 estimate alone), shows a progress line with the true node, the estimated node and the distance to go,
 writes an MP4 of the tip camera (tracked lumens, their labels and the estimate drawn on it) beside a tree
-diagram lighting the estimated and the true node, and a JSON summary. Exit status: 0 when the target was
+diagram lighting the estimated and the true node, and a JSON summary; with ``--trace``, a per-frame JSON Lines
+file of the true node beside the localizer's estimate and tracked lumens. Exit status: 0 when the target was
 reached, 1 when not, 2 for bad arguments (a bad target prints the valid ones).
 
 :func:`run_episode` is the one rollout loop; ``python -m agents.evaluate`` runs it over many episodes.
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -24,6 +25,10 @@ from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
 from localization.detectors import DETECTORS, make_detector
+
+if TYPE_CHECKING:
+    from localization.tree import AirwayTree
+    from localization.types import Estimate
 
 # Per-step lists in a summary: kept in envs.run's JSON, dropped from agents.evaluate's per-episode rows.
 PER_STEP_KEYS = ("tip_positions", "true_nodes", "estimated_nodes", "wall_forces")
@@ -42,6 +47,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=1800, help="step limit (1 step = 1 frame at 30 fps), default 1800")
     p.add_argument("--video", type=Path, default=None, help="MP4: tip camera with the localizer's tracks and estimate, beside the tree diagram (default runs/<target>-a<anatomy>-s<seed>.mp4)")
     p.add_argument("--json", type=Path, default=None, help="JSON summary (default runs/<target>-a<anatomy>-s<seed>.json)")
+    p.add_argument("--trace", type=Path, default=None, metavar="JSONL",
+                   help="also write a per-frame trace as JSON Lines (one object per frame, reset first): true and "
+                        "estimated node, motion direction, switch pending, node probabilities and every tracked lumen "
+                        "(id, label, active, box in pixels); for finding where an episode went wrong")
     p.add_argument("--image-size", type=int, default=256, help="camera frame size in pixels, default 256")
     p.add_argument("--appearance", type=appearance_arg, default=AppearanceConfig(), metavar="LEVEL", help=APPEARANCE_HELP)
     p.add_argument("--breathing", type=breathing_arg, default=0.0, metavar="MM",
@@ -140,9 +149,28 @@ def run_episode(env: BronchoscopyEnv, policy: Policy, seed: int, max_steps: int,
     }
 
 
+def trace_record(step: int, info: dict, estimate: Estimate | None, tree: AirwayTree) -> dict[str, Any]:
+    """One frame of ``--trace``: what the simulator knows (true node, distance, wall force) beside what the
+    localizer estimated from the frame (None fields and no tracks when the episode runs no localizer)."""
+    record: dict[str, Any] = {
+        "step": step, "true_node": info["node"], "distance_to_target_mm": round(1e3 * float(info["distance_to_target"]), 2),
+        "wall_force": round(float(info["wall_force"]), 5) if step else 0.0,
+        "estimated_node": None, "direction": None, "switch_pending": None, "probabilities": None, "tracks": [],
+    }
+    if estimate is not None:
+        record.update({
+            "estimated_node": estimate.node, "direction": estimate.direction.value,
+            "switch_pending": estimate.switch_pending,
+            "probabilities": {n: round(float(p), 4) for n, p in zip(tree.nodes, estimate.probabilities)},
+            "tracks": [{"id": t.id, "label": t.label, "active": t.active, "n_lost": t.n_lost,
+                        "box": [round(float(v), 1) for v in t.box]} for t in estimate.tracks],
+        })
+    return record
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from envs.outputs import VideoWriter, write_json
+    from envs.outputs import VideoWriter, write_json, write_jsonl
     from localization.tree import AirwayTree, UnknownNodeError
 
     tree = AirwayTree.load()
@@ -180,11 +208,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     overlay = EpisodeOverlay(tree, *env.image_size)
     bar = tqdm(total=args.max_steps, disable=args.no_progress, unit="step", dynamic_ncols=True, file=sys.stderr)
+    trace: list[dict[str, Any]] = []
     with VideoWriter(video_path, fps=env.metadata["render_fps"]) as video:
 
         def on_step(step: int, info: dict) -> None:
             estimate = env.estimate
             video.append(overlay(env.render(), true_node=info["node"], target=target, estimate=estimate))
+            if args.trace is not None:
+                trace.append(trace_record(step, info, estimate, tree))
             if step:
                 bar.update(1)
             est = estimate.node if estimate is not None else "-"
@@ -196,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     env.close()
     summary.update({"anatomy": args.anatomy, "seed": args.seed, "policy": args.policy, "detector": args.detector,
                     "video": str(video_path)})
+    if args.trace is not None:
+        summary["trace"] = str(args.trace)
+        write_jsonl(args.trace, trace)
     write_json(json_path, summary)
     verdict = "reached" if summary["success"] else "did not reach"
     accuracy = summary["localization_accuracy"]

@@ -83,3 +83,24 @@ def test_missing_level_set_weights_exit_2_in_one_line(tmp_path, monkeypatch, cap
     err = capsys.readouterr().err
     assert code == 2 and "none.npz" in err and "--detector levelset" in err and err.strip().count("\n") == 0
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_trace_holds_one_record_per_frame_with_the_localizers_tracks(tmp_path) -> None:
+    trace, summary = tmp_path / "t.jsonl", tmp_path / "t.json"
+    out = _run("--target", "RMB", "--max-steps", "240", "--trace", str(trace), "--json", str(summary),
+               "--video", str(tmp_path / "t.mp4"), "--no-progress")
+    assert out.returncode in (0, 1), out.stderr
+    data = json.loads(summary.read_text())
+    records = [json.loads(line) for line in trace.read_text().splitlines()]
+    assert data["trace"] == str(trace)
+    assert [r["step"] for r in records] == list(range(data["steps"] + 1))
+    assert [r["true_node"] for r in records] == data["true_nodes"]
+    assert [r["estimated_node"] for r in records] == data["estimated_nodes"]
+    nodes = AirwayTree.load().nodes
+    for r in records:
+        assert set(r["probabilities"]) == set(nodes) and abs(sum(r["probabilities"].values()) - 1.0) < 1e-2
+        assert r["direction"] in ("forward", "backward", "still")
+    tracks = [t for r in records for t in r["tracks"]]
+    assert tracks, "the scope approaching the main carina tracks lumens"
+    assert all(0 <= t["box"][0] < t["box"][2] <= 256 and 0 <= t["box"][1] < t["box"][3] <= 256 for t in tracks)
+    assert {t["label"] for t in tracks} & {"LMB", "RMB"}  # the carina's lumens are labelled
