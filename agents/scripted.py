@@ -59,8 +59,18 @@ session 18, looking for the out-of-view lumen in the direction the tree file giv
 view (both image axes, from the nominal azimuths at their fork) instead of left or right of them, for
 the case of anatomy 119 to LB4+5 (the tip at TriLUL facing LB3, LB4+5 below it): on 111-120 LB4+5 went
 from 6 to 9 of 10 but the right side lost seven episodes (anatomies 112 and 116: the search at RMB and
-BI now bends down or up as well), 127 against 131 of 140. Each fixed the episode it was written for
-and broke others.
+BI now bends down or up as well), 127 against 131 of 140. In session 19, against this code's 131 (111-120),
+32 of 48 (27-50 to RB4+5 and LB4+5, the development set), 128 (51-60) and 137 (101-110): looking above or
+below the visible lumens, instead of beside them, where the tree file separates the wanted orifice from
+them more vertically than horizontally (at TriLUL the lingula opens below LB3; at LMB TriLUL above LLB6)
+132, 39 (LB4+5 24 of 24), 123 (LLB6's subtree lost at anatomies 54, 58, 59: from LMB, the wide box of
+TriLUL at the top of the view puts "below it" near the centre, and the tip creeps into TriLUL); the same
+below the lobar level only (not at TRA, LMB, RMB) 133, 34, 126, 137; with the aim at least
+``side_offset`` past the centre of the view 130, 34; left-right first, then after each stuck back-off the
+other way of looking, the back-off 40 frames times the number of back-offs 132, 34, 124, 137. None is
+better on every set; the net gains are within what one anatomy set's episodes move by chance. Keeping on
+for 30 frames at the largest lumen after an estimated entry (the localizer names BI entered while the
+tip is still in RMB, anatomies 32, 42, 43 to RB4+5) did not save those episodes.
 """
 
 from __future__ import annotations

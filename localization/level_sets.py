@@ -51,7 +51,12 @@ validation anatomies 51-60 118 of 140 (84.3 %, SPL 0.81; 128 with K-means), the 
 (RLL7, RB4+5, TriRLL, RB9+10 4 failures each, BI 3) and some right-side episodes that K-means loses won;
 on anatomies 27-50 to RB4+5 and LB4+5 32 of 48, as with K-means, with other failures: the lower lobe's
 way on and the middle lobe's orifice seen from BI, one K-means box, are two boxes here (no wrong turn
-into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the mechanism below. So
+into RLL7 any more), but 7 of the 9 RB4+5 failures end in TriRUL, the mechanism below. Keeping the
+K-means boxes but replacing one by the level-set boxes when two or more of these lie inside it (60 % of
+their area; scratch, session 19): on the test sequences precision / recall 85.7 / 87.0 % and BT / BT+D
+94.3 / 93.4 % (test07, RLL7, 83.3 % for BT+D); in closed loop 30 of the first 46 of the 27-50 episodes
+(the K-means code: 32 of 48), RB4+5 still turning into RLL7 at 37, 38 and 44, so the blob is not the
+whole of that failure. So
 :class:`~localization.pipeline.BronchoTop` keeps the paper's K-means detector until the downstream
 modules are checked (and if need be re-tuned on the training sequences) with these boxes.
 
