@@ -19,7 +19,11 @@ It plans the tree path from the estimated node to the target and picks what to s
 6. labelled lumens in view, none towards the path: the wanted lumen is out of view. The tree's
    left-to-right order says on which side of the visible ones it lies; bend that way and creep on
    until it appears (a lobar orifice on the side wall, such as the right upper lobe's, comes into view
-   only from near it and turned towards it);
+   only from near it and turned towards it). Except for a side opening above or below them: when the
+   wanted branch leaves its fork more steeply than every visible one and the tree file
+   (:meth:`~localization.tree.AirwayTree.offset`) puts it further above or below them than beside
+   them, look below or above instead (inside TriLUL the lingula opens below LB3, from LMB TriLUL above
+   LLB6). The way on (the shallower branch) is still looked for beside the lumens in view;
 7. stuck: the estimate has not changed for ``stuck_frames`` frames below the trachea (a blind end,
    such as a segmental branch the tree model does not name, or the tip caught at a carina): retract
    for ``retreat_frames``, straightening, and try again;
@@ -43,7 +47,9 @@ learned parameters, and anatomies 21-26, among the PPO training anatomies, were 
 Held out, on 21-26 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches
 76.2 % of the 14 targets, against 97.9, 95.7 and 95.0 % on 101-110 at seeds 0, 1, 2; on the
 validation anatomies 51-60, held out for it too, 91.4 % (``--anatomies 51-60``); on anatomies 111-120,
-first run on 2026-12-18, 93.6 and 91.4 % at seeds 0 and 1 (RB4+5 11 of 20, LB4+5 14). Before module C's
+first run on 2026-12-18, 93.6 and 91.4 % at seeds 0 and 1 (RB4+5 11 of 20, LB4+5 14); these are
+before rule 6's side-opening exception (below), with which seed 0 gives 97.9 % on 101-110, 91.4 % on
+51-60 and 95.0 % on 111-120 (the other seeds and 21-26 were not run again). Before module C's
 ``rise_retraction`` and module B's lost-label check these were 75.0 % on 21-26, 96.4, 90.0 and 97.9
 % on 101-110 and 86.4 % on 51-60; before module C read sustained retractions and stopped reading a
 lone lumen at the image edge as an entry (:mod:`localization.bayes`), 65.5 % on 21-26 and 91.4 % on
@@ -59,18 +65,21 @@ session 18, looking for the out-of-view lumen in the direction the tree file giv
 view (both image axes, from the nominal azimuths at their fork) instead of left or right of them, for
 the case of anatomy 119 to LB4+5 (the tip at TriLUL facing LB3, LB4+5 below it): on 111-120 LB4+5 went
 from 6 to 9 of 10 but the right side lost seven episodes (anatomies 112 and 116: the search at RMB and
-BI now bends down or up as well), 127 against 131 of 140. In session 19, against this code's 131 (111-120),
-32 of 48 (27-50 to RB4+5 and LB4+5, the development set), 128 (51-60) and 137 (101-110): looking above or
-below the visible lumens, instead of beside them, where the tree file separates the wanted orifice from
-them more vertically than horizontally (at TriLUL the lingula opens below LB3; at LMB TriLUL above LLB6)
-132, 39 (LB4+5 24 of 24), 123 (LLB6's subtree lost at anatomies 54, 58, 59: from LMB, the wide box of
-TriLUL at the top of the view puts "below it" near the centre, and the tip creeps into TriLUL); the same
-below the lobar level only (not at TRA, LMB, RMB) 133, 34, 126, 137; with the aim at least
-``side_offset`` past the centre of the view 130, 34; left-right first, then after each stuck back-off the
-other way of looking, the back-off 40 frames times the number of back-offs 132, 34, 124, 137. None is
-better on every set; the net gains are within what one anatomy set's episodes move by chance. Keeping on
-for 30 frames at the largest lumen after an estimated entry (the localizer names BI entered while the
-tip is still in RMB, anatomies 32, 42, 43 to RB4+5) did not save those episodes.
+BI now bends down or up as well), 127 against 131 of 140.
+
+The side-opening exception in rule 6 (session 19) is what was kept of that. Against the code without it
+(111-120: 131 of 140; anatomies 27-50 to RB4+5 and LB4+5, the development set: 32 of 48; 51-60: 128;
+101-110: 137), with it: 133, 39 (LB4+5 24 of 24, from 17), 128 (no episode changed) and 137 (none changed); SPL 0.86, 0.82, 0.91 on the full sets. The case
+was anatomy 47 (and 119) to LB4+5: the tip inside TriLUL faces LB3 from close by, and LB4+5, below LB3 and
+only slightly right of it, never shows while the tip searches right of LB3 at its height. Tried on the
+same sets and not kept: looking above or below for any wanted branch (not only steeper ones) 132, 39,
+123 (LLB6's subtree lost at anatomies 54, 58, 59: from LMB, TriLUL's wide box at the top of the view
+puts "below it" near the centre, and the creeping tip goes into TriLUL); that below the main bronchi
+only 133, 34, 126, 137; that with the aim at least ``side_offset`` past the centre of the view 130, 34;
+left-right first, then the other way after each stuck back-off, the back-off 40 frames times their
+number, 132, 34, 124, 137. Keeping on for 30 frames at the largest lumen after an estimated entry (the
+localizer names BI entered while the tip is still in RMB, anatomies 32, 42, 43 to RB4+5) did not save
+those episodes.
 """
 
 from __future__ import annotations
@@ -196,10 +205,17 @@ class ScriptedPolicy:
         if elsewhere.any():
             # Look beside the visible lumens while creeping on. Backing off instead would read as a
             # retraction to the localizer, which then moves its estimate up the tree.
-            left = all(tree.left_of(want, labels[i]) for i in np.flatnonzero(elsewhere))
+            idx = np.flatnonzero(elsewhere)
+            dx, dy = np.mean([tree.offset(want, labels[i]) for i in idx], axis=0)
+            steeper = all(tree.fork_angles(want, labels[i])[0] > tree.fork_angles(want, labels[i])[1] for i in idx)
             seen = boxes[elsewhere]
-            x = seen[:, 0].min() - g.side_offset if left else seen[:, 2].max() + g.side_offset
-            y = 0.5 * (seen[:, 1].min() + seen[:, 3].max())
+            if steeper and abs(dy) > abs(dx):
+                x = 0.5 * (seen[:, 0].min() + seen[:, 2].max())
+                y = seen[:, 3].max() + g.side_offset if dy > 0 else seen[:, 1].min() - g.side_offset
+            else:
+                left = all(tree.left_of(want, labels[i]) for i in idx)
+                x = seen[:, 0].min() - g.side_offset if left else seen[:, 2].max() + g.side_offset
+                y = 0.5 * (seen[:, 1].min() + seen[:, 3].max())
             self._steer(np.array([x, y, x, y]), 0.0)
             return self._command(g.creep_speed)
         return self._steer(_union(boxes[present]), g.speed if present.sum() == 1 else g.search_speed)

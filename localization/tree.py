@@ -270,10 +270,23 @@ class AirwayTree:
         ``a`` at their common branching point opens left of the one towards ``b`` (nominal azimuths;
         for model children this is ``children_left_to_right``). Neither may be an ancestor of the
         other: then they have no left-right order and this raises ValueError."""
+        return self.offset(a, b)[0] < 0.0
+
+    def offset(self, a: str, b: str) -> tuple[float, float]:
+        """Where branch ``a`` lies from ``b`` in the image, scope upright: the difference of the
+        :meth:`image_direction` of the branches towards ``a`` and towards ``b`` at their common branching
+        point (x right, y down). Neither may be an ancestor of the other (ValueError)."""
         if self.is_ancestor(a, b) or self.is_ancestor(b, a):
             raise ValueError(f"{a} and {b} lie on one path from the root; they have no left-right order")
         up, down, k = self._fork(a, b)
-        return self.image_direction(up[k])[0] < self.image_direction(down[k])[0]
+        (ax, ay), (bx, by) = self.image_direction(up[k]), self.image_direction(down[k])
+        return (ax - bx, ay - by)
+
+    def fork_angles(self, a: str, b: str) -> tuple[float, float]:
+        """The nominal angles (degrees) at which the branches towards ``a`` and towards ``b`` leave their
+        common branching point."""
+        up, down, k = self._fork(a, b)
+        return (self._branches[up[k]].angle_deg.nominal, self._branches[down[k]].angle_deg.nominal)
 
     def is_ancestor(self, ancestor: str, name: str) -> bool:
         """True when ``ancestor`` lies on the path from the root to ``name`` (a node is its own ancestor)."""

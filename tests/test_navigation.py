@@ -47,7 +47,7 @@ def _obs(node: str, target: str, boxes: list[tuple[float, float, float, float]],
     ahead = set(TREE.path(node, target)[1:])
     for k, (box, label) in enumerate(zip(boxes, labels)):
         lumens[k] = [1.0, *box, float(label in ahead), 1.0]
-        codes[k] = 0 if label is None else 1 + TREE.index(label)
+        codes[k] = 0 if label is None else 1 + TREE.branches.index(label)
     return {"node": TREE.index(node), "target": TREE.index(target), "lumens": lumens, "labels": codes}
 
 
@@ -71,6 +71,25 @@ def test_scripted_policy_looks_beside_the_visible_lumens_for_an_unseen_one() -> 
     for _ in range(5):
         action = policy.act(_obs("TRA", "LMB", [(0.4, 0.4, 0.6, 0.6)], ["RMB"]))
     assert action[1] < 0
+
+
+def test_scripted_policy_looks_where_the_tree_puts_an_unseen_side_opening() -> None:
+    # Inside TriLUL with only LB3 in view: the lingula leaves more steeply and opens below LB3, so the
+    # tip bends down; from LMB with only LLB6 (the way on) in view, TriLUL opens above it: up.
+    def bend(node: str, target: str, label: str, steps: int = 5) -> np.ndarray:
+        policy = ScriptedPolicy(TREE)
+        for _ in range(steps):
+            action = policy.act(_obs(node, target, [(0.4, 0.4, 0.6, 0.6)], [label]))
+        return action
+
+    down = bend("TriLUL", "LB4+5", "LB3")
+    assert down[2] < 0 and abs(down[1]) < 1e-6
+    up = bend("LMB", "LB4+5", "LLB6")
+    assert up[2] > 0 and abs(up[1]) < 1e-6
+    # The way on, shallower than the lumen in view, is looked for beside it as in the paper's order:
+    # LLB6 right of TriLUL (LB9+10 wanted from LMB), not below it.
+    aside = bend("LMB", "LB9+10", "TriLUL")
+    assert aside[1] > 0 and abs(aside[2]) < 1e-6
 
 
 def test_scripted_policy_settles_into_the_target_then_holds() -> None:

@@ -60,6 +60,33 @@ def test_left_to_right_order_matches_nominal_geometry(tree: AirwayTree) -> None:
         assert xs == sorted(xs), f"{node}: {kids} project at {xs}"
 
 
+def test_offset_between_orifices_matches_nominal_geometry(tree: AirwayTree) -> None:
+    """``offset(a, b)``, where orifice a lies from orifice b in the image (x right, y down), agrees with the
+    nominal airway projected on an upright camera looking down their parent, on both axes."""
+    seg = build_skeleton(tree, 0)
+    for node in tree.nodes:
+        kids = tree.all_children(node)
+        parent = seg[node]
+        for a in kids:
+            for b in kids:
+                if a == b:
+                    continue
+                dx, dy = tree.offset(a, b)
+                right = float((seg[a].direction - seg[b].direction) @ parent.right)
+                down = -float((seg[a].direction - seg[b].direction) @ parent.up)
+                assert (dx, dy) == pytest.approx(tuple(-v for v in tree.offset(b, a)))
+                assert abs(dx) < 1e-9 or (dx > 0) == (right > 0), f"{node}: {a} from {b}: x {dx} vs {right}"
+                assert abs(dy) < 1e-9 or (dy > 0) == (down > 0), f"{node}: {a} from {b}: y {dy} vs {down}"
+                assert tree.left_of(a, b) == (dx < 0)
+                assert tree.fork_angles(a, b) == (tree.branch(a).angle_deg.nominal, tree.branch(b).angle_deg.nominal)
+    dx, dy = tree.offset("LB4+5", "LB3")
+    assert dy > abs(dx)  # the lingula opens below LB3
+    assert tree.fork_angles("LB9+10", "TriLUL") == (tree.branch("LLB6").angle_deg.nominal,
+                                                    tree.branch("TriLUL").angle_deg.nominal)
+    with pytest.raises(ValueError, match="one path"):
+        tree.offset("LMB", "LB4+5")
+
+
 def test_every_value_has_a_source_and_lies_in_its_range(tree: AirwayTree) -> None:
     for name in tree.branches:
         b = tree.branch(name)
