@@ -69,8 +69,8 @@ BI now bends down or up as well), 127 against 131 of 140.
 
 The side-opening exception in rule 6 (session 19) is what was kept of that. Against the code without it
 (111-120: 131 of 140; anatomies 27-50 to RB4+5 and LB4+5, the development set: 32 of 48; 51-60: 128;
-101-110: 137), with it: 133, 39 (LB4+5 24 of 24, from 17), 128 (no episode changed) and 137 (none changed); SPL 0.86, 0.82, 0.91 on the full sets. The case
-was anatomy 47 (and 119) to LB4+5: the tip inside TriLUL faces LB3 from close by, and LB4+5, below LB3 and
+101-110: 137), with it: 133, 39 (LB4+5 24 of 24, from 17), 128 (no episode changed) and 137 (none
+changed); SPL 0.86, 0.82, 0.91 on the full sets. The case was anatomy 47 (and 119) to LB4+5: the tip inside TriLUL faces LB3 from close by, and LB4+5, below LB3 and
 only slightly right of it, never shows while the tip searches right of LB3 at its height. Tried on the
 same sets and not kept: looking above or below for any wanted branch (not only steeper ones) 132, 39,
 123 (LLB6's subtree lost at anatomies 54, 58, 59: from LMB, TriLUL's wide box at the top of the view
@@ -207,7 +207,7 @@ class ScriptedPolicy:
             # retraction to the localizer, which then moves its estimate up the tree.
             idx = np.flatnonzero(elsewhere)
             dx, dy = np.mean([tree.offset(want, labels[i]) for i in idx], axis=0)
-            steeper = all(tree.fork_angles(want, labels[i])[0] > tree.fork_angles(want, labels[i])[1] for i in idx)
+            steeper = all(a > b for a, b in (tree.fork_angles(want, labels[i]) for i in idx))
             seen = boxes[elsewhere]
             if steeper and abs(dy) > abs(dx):
                 x = 0.5 * (seen[:, 0].min() + seen[:, 2].max())
