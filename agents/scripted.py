@@ -206,14 +206,15 @@ class ScriptedPolicy:
             # Look beside the visible lumens while creeping on. Backing off instead would read as a
             # retraction to the localizer, which then moves its estimate up the tree.
             idx = np.flatnonzero(elsewhere)
-            dx, dy = np.mean([tree.offset(want, labels[i]) for i in idx], axis=0)
+            offsets = np.array([tree.offset(want, labels[i]) for i in idx])
+            dx, dy = offsets.mean(axis=0)
             steeper = all(a > b for a, b in (tree.fork_angles(want, labels[i]) for i in idx))
             seen = boxes[elsewhere]
             if steeper and abs(dy) > abs(dx):
                 x = 0.5 * (seen[:, 0].min() + seen[:, 2].max())
                 y = seen[:, 3].max() + g.side_offset if dy > 0 else seen[:, 1].min() - g.side_offset
             else:
-                left = all(tree.left_of(want, labels[i]) for i in idx)
+                left = bool((offsets[:, 0] < 0.0).all())  # tree.left_of, from the offsets already read
                 x = seen[:, 0].min() - g.side_offset if left else seen[:, 2].max() + g.side_offset
                 y = 0.5 * (seen[:, 1].min() + seen[:, 3].max())
             self._steer(np.array([x, y, x, y]), 0.0)
