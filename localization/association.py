@@ -70,6 +70,25 @@ paper is vague, and why:
   of *active* tracks ("tracked lumens in the current frame", Fig. 4), and only active tracks get new
   labels. A lost track keeps a label that is still valid (it may come back), but it neither forces a
   larger layout nor takes a label.
+* **A side opening in view takes no label.** The side openings (RB6 at BI, LB6 at LLB6) are left out
+  of the layouts, but from BI, RB6's orifice does show in closed loop, far out below the centre of the
+  view (seen obliquely, a flat lumen, often cut by the bottom edge). As the only lumen besides BI's far
+  end (the lower lobe's way on and the middle lobe's orifice still one blob), it made two lumens and
+  took a label, TriRLL or RLL7's other orifice, and the blob the other: RB5 or RB7. When the blob then
+  split, its track and label followed the lower lobe's piece and the middle lobe's orifice took the
+  free label beside it, so the estimate read RB4+5 entered while the scope went down RLL7 (anatomies
+  30, 38, 40, 41 to RB4+5); or, the localizer having named BI entered at the end of RMB, "RB7" on BI's
+  far end sent the scripted policy's search right of it, where TriRUL's orifice came back and took
+  RB4+5's label (43, 108). A lumen whose centre lies where a side opening shows
+  (:func:`at_side_opening`: within SIDE_OPENING_MAX_ANGLE_DEG of its nominal direction and at least
+  SIDE_OPENING_MIN_OFFSET out) is therefore taken for it: it keeps no new label and takes no part in
+  labelling the others (the blob stays unlabelled until it splits into two lumens of its own). The
+  recorded sequences do not change (BT / BT+D on the test sequences 94.76 / 95.03 %, training and
+  switch sequences the same to the frame); closed loop, scripted policy at seed 0 against the code
+  without it: anatomies 27-50 to RB4+5 and LB4+5 39 -> 45 of 48, 51-60 128 -> 133 of 140, 111-120 133 ->
+  136, 101-110 137 -> 138, no episode lost (the angle and offset were set on 30, 38, 43 and 108; with
+  the lumen required to touch the frame's edge instead, 42 of 48; with an offset of 0.6, 44 and 133 on
+  51-60).
 * **A lone lumen is not labelled.** With a single active lumen the scope is in a branch looking down
   it; that lumen is the current branch's far end, not yet any one child. New labels are given only
   while two or more lumens are active; a label given then is kept by the lumen that remains, and that
@@ -125,14 +144,25 @@ from functools import lru_cache
 from itertools import combinations, permutations
 
 from localization.tree import AirwayTree
-from localization.types import Track
+from localization.types import Box, Track
 
 # Segmental branches leaving their parent more steeply than this open on the side wall and show as a
 # lumen only when the tip turns to them: on the recorded sequences' ground truth, RB6 and LB6 (70 deg)
 # are never in view from BI and LMB, where TriRUL (60 deg) is seen from RMB. They take no label. (The
 # ground truth leaves out orifices seen obliquely: in closed loop RB6 does show at the bottom edge of the
-# view from BI on some anatomies, e.g. 30 and 38; labelling it was tried, see the module docstring.)
+# view from BI on some anatomies, e.g. 30 and 38; labelling it was tried, see the module docstring; such
+# a lumen is now left unlabelled, see SIDE_OPENING_MAX_ANGLE_DEG.)
 MAX_SEGMENTAL_ANGLE_DEG = 65.0
+
+# A side opening shows, if at all, as a lumen far out in its direction, often near the frame's edge
+# (RB6 from BI, in closed loop: on anatomies 30 and 38 a flat lumen 0.7-0.85 of the half-frame below
+# the centre, the lower lobe's way on and the middle lobe's orifice one blob above it; on 43 and 108,
+# seen from the end of RMB as the localizer names BI entered, 0.55-0.6 out below-right of BI's far end).
+# A lumen whose centre lies within this angle of a side opening's nominal image direction, and at least
+# this far from the centre of the view (fraction of the half-frame), is taken for that opening.
+SIDE_OPENING_MAX_ANGLE_DEG = 35.0
+SIDE_OPENING_MIN_OFFSET = 0.5
+SIDE_OPENING_MIN_COS = math.cos(math.radians(SIDE_OPENING_MAX_ANGLE_DEG))
 
 # Two labelled lumens must lie the way the tree file puts their labels, within this angle: the
 # recorded sequences' orifice pairs lie within 30 degrees of their nominal directions, and BT's accuracy
@@ -210,10 +240,43 @@ def label_positions(tree: AirwayTree, node: str) -> dict[str, Point]:
     return _layouts_and_positions(tree, node)[1]
 
 
-def associate(tracks: Sequence[Track], node: str, tree: AirwayTree) -> dict[int, str | None]:
-    """The label of every track (by id) when the scope was last at ``node``; None for unlabelled."""
+def side_openings(tree: AirwayTree, node: str) -> tuple[str, ...]:
+    """The segmental branches opening on the side wall at ``node``'s branching point (no label, see
+    MAX_SEGMENTAL_ANGLE_DEG): RB6 at BI, LB6 at LLB6."""
+    return tuple(c for c in tree.all_children(node) if c not in orifices(tree, node))
+
+
+def at_side_opening(box: Box, node: str, tree: AirwayTree, frame_size: tuple[int, int]) -> bool:
+    """Whether ``box`` (pixels of a ``frame_size`` = (width, height) frame) lies where one of ``node``'s
+    side openings shows (see SIDE_OPENING_MAX_ANGLE_DEG; nominal directions, the scope upright)."""
+    width, height = frame_size
+    x, y = box.center
+    ox, oy = (2.0 * x - width) / width, (2.0 * y - height) / height
+    r = math.hypot(ox, oy)
+    if r < SIDE_OPENING_MIN_OFFSET:
+        return False
+    return any(
+        (ox * dx + oy * dy) / r >= SIDE_OPENING_MIN_COS
+        for dx, dy in (tree.image_direction(c) for c in side_openings(tree, node))
+    )
+
+
+def associate(
+    tracks: Sequence[Track], node: str, tree: AirwayTree, frame_size: tuple[int, int] | None = None
+) -> dict[int, str | None]:
+    """The label of every track (by id) when the scope was last at ``node``; None for unlabelled.
+
+    With ``frame_size`` (width, height in pixels), an unlabelled lumen far out where a side opening of
+    ``node`` shows (:func:`at_side_opening`) is taken for that opening: it stays unlabelled and takes no
+    part in the labelling of the others.
+    """
     if not tracks:
         return {}
+    if frame_size is not None:
+        aside = {t.id for t in tracks if t.label is None and t.active and at_side_opening(t.box, node, tree, frame_size)}
+        if aside:
+            labels = associate([t for t in tracks if t.id not in aside], node, tree)
+            return {**labels, **dict.fromkeys(aside)}
     positions = label_positions(tree, node)
     candidates = []
     for layout, expanded in all_layouts(tree, node):

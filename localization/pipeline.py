@@ -118,7 +118,7 @@ class BronchoTop:
         t2 = perf_counter()
         tracks = self.tracker.update(boxes)
         t3 = perf_counter()
-        tracks = self.tracker.set_labels(associate(tracks, self.filter.node, self.tree))
+        tracks = self.tracker.set_labels(associate(tracks, self.filter.node, self.tree, (gray.shape[1], gray.shape[0])))
         t4 = perf_counter()
         direction, expansion = self.motion.direction(small)
         t5 = perf_counter()
