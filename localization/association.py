@@ -93,6 +93,22 @@ paper is vague, and why:
   it; that lumen is the current branch's far end, not yet any one child. New labels are given only
   while two or more lumens are active; a label given then is kept by the lumen that remains, and that
   labelled lone lumen is what module C reads as "entered this child".
+* **But a lone lumen that shrinks out of its track keeps its label.** Approaching RMB from the
+  trachea, RMB's box can grow to the whole dark region for a few frames and fall back to its core
+  (anatomy 56 in closed loop: 106 px wide, then 60 px inside it, IoU 0.28, below the tracker's 0.3): the
+  track is lost, the core starts a new track, and, a lone lumen being unlabelled, RMB's label is gone.
+  Inside RMB, BI's and TriRUL's lumens were then labelled with the trachea's children, LMB and RMB, and
+  the estimate stayed at TRA while the scope went down the right lung (closed loop, anatomies 42 and
+  56; the recorded switch sequence of anatomy 25, 97 frames). When the one lumen in view is a new
+  track lying inside (HAND_OVER_INSIDE) the last box of the one lost labelled track, that track's
+  label moves to it. The tracker's version of this, a detection continuing any track whose box
+  contains it, was measured and not kept (see :mod:`localization.tracking`): in scenes with several
+  lumens it joined the wrong ones; this acts only with one lumen in view. Measured against the code
+  without it (with the side-opening rule above), scripted policy at seed 0: 51-60 133 -> 135 of 140 (56
+  to BI and to RB4+5), 111-120 136 -> 137, 101-110 138 -> 138, 27-50 to RB4+5 and LB4+5 45 -> 45 (42
+  won; 45 lost: the core took RMB's label 22 frames before the tip left the trachea, and the scope went
+  on into TriRUL); replayed, the switch sequence of anatomy 25 (TriRUL) 71.9 -> 86.8 % (BT) and 88.8 %
+  (BT+D), the test, training and other switch sequences unchanged.
 
 Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
 51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
@@ -163,6 +179,9 @@ MAX_SEGMENTAL_ANGLE_DEG = 65.0
 SIDE_OPENING_MAX_ANGLE_DEG = 35.0
 SIDE_OPENING_MIN_OFFSET = 0.5
 SIDE_OPENING_MIN_COS = math.cos(math.radians(SIDE_OPENING_MAX_ANGLE_DEG))
+
+# A lone new lumen at least this much inside a lost labelled track's last box is that lumen's core.
+HAND_OVER_INSIDE = 0.9
 
 # Two labelled lumens must lie the way the tree file puts their labels, within this angle: the
 # recorded sequences' orifice pairs lie within 30 degrees of their nominal directions, and BT's accuracy
@@ -272,6 +291,9 @@ def associate(
     """
     if not tracks:
         return {}
+    handed = _hand_over(tracks)
+    if handed is not None:
+        return handed
     if frame_size is not None:
         aside = {t.id for t in tracks if t.label is None and t.active and at_side_opening(t.box, node, tree, frame_size)}
         if aside:
@@ -286,6 +308,26 @@ def associate(
         expanded_length = sum(tree.branch(c).length_mm.nominal for c in expanded)
         candidates.append(((-kept, -labelled, len(layout), misfit, expanded_length), labels))
     return min(candidates, key=lambda c: c[0])[1]
+
+
+def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
+    """The labels when the one lumen in view is unlabelled and lies inside the last box of the one lost
+    labelled track that holds it (see HAND_OVER_INSIDE): that track's label moves to it. Else None."""
+    active = [t for t in tracks if t.active]
+    if len(active) != 1 or active[0].label is not None:
+        return None
+    lone = active[0]
+    hosts = [t for t in tracks if not t.active and t.label is not None and _inside(lone.box, t.box) >= HAND_OVER_INSIDE]
+    if len(hosts) != 1:
+        return None
+    return {**{t.id: t.label for t in tracks}, hosts[0].id: None, lone.id: hosts[0].label}
+
+
+def _inside(a: Box, b: Box) -> float:
+    """The fraction of box ``a`` that lies inside box ``b``."""
+    w = min(a.x1, b.x1) - max(a.x0, b.x0)
+    h = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return max(0.0, w) * max(0.0, h) / a.area if a.area > 0 else 0.0
 
 
 def _label_layout(

@@ -235,3 +235,19 @@ def test_a_lumen_far_out_where_a_side_opening_shows_takes_no_label(tree):
     assert all(associate([blob, lifted], "BI", tree, (256, 256)).values())
     right = Track(id=2, box=Box(200, 100, 256, 160))
     assert all(associate([blob, right], "BI", tree, (256, 256)).values())
+
+
+def test_a_lone_lumen_shrinking_out_of_its_lost_track_takes_over_its_label(tree):
+    # Anatomy 56 from the trachea: RMB's box grew to the dark region around it and fell back to its
+    # core, too small for the tracker's IoU; the core, alone in view, is RMB's lumen still.
+    grown = Track(id=0, box=Box(79, 64, 185, 187), label="RMB", active=False, n_lost=2)
+    core = Track(id=2, box=Box(84, 109, 144, 170))
+    assert associate([grown, core], "TRA", tree, (256, 256)) == {0: None, 2: "RMB"}
+    # Not when the lumen is not inside that box, when two lost labelled boxes hold it, or when another
+    # lumen is in view (then the labels are given by the layout as ever).
+    beside = Track(id=2, box=Box(150, 109, 210, 170))
+    assert associate([grown, beside], "TRA", tree, (256, 256)) == {0: "RMB", 2: None}
+    other = Track(id=1, box=Box(70, 60, 190, 190), label="LMB", active=False, n_lost=1)
+    assert associate([grown, other, core], "TRA", tree, (256, 256)) == {0: "RMB", 1: "LMB", 2: None}
+    left = Track(id=3, box=box_at(40))
+    assert associate([grown, core, left], "TRA", tree, (256, 256))[0] == "RMB"
