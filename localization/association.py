@@ -259,6 +259,7 @@ def label_positions(tree: AirwayTree, node: str) -> dict[str, Point]:
     return _layouts_and_positions(tree, node)[1]
 
 
+@lru_cache(maxsize=None)
 def side_openings(tree: AirwayTree, node: str) -> tuple[str, ...]:
     """The segmental branches opening on the side wall at ``node``'s branching point (no label, see
     MAX_SEGMENTAL_ANGLE_DEG): RB6 at BI, LB6 at LLB6."""
@@ -317,17 +318,11 @@ def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
     if len(active) != 1 or active[0].label is not None:
         return None
     lone = active[0]
-    hosts = [t for t in tracks if not t.active and t.label is not None and _inside(lone.box, t.box) >= HAND_OVER_INSIDE]
+    inside = lone.box.area * HAND_OVER_INSIDE
+    hosts = [t for t in tracks if not t.active and t.label is not None and lone.box.overlap(t.box) >= inside]
     if len(hosts) != 1:
         return None
     return {**{t.id: t.label for t in tracks}, hosts[0].id: None, lone.id: hosts[0].label}
-
-
-def _inside(a: Box, b: Box) -> float:
-    """The fraction of box ``a`` that lies inside box ``b``."""
-    w = min(a.x1, b.x1) - max(a.x0, b.x0)
-    h = min(a.y1, b.y1) - max(a.y0, b.y0)
-    return max(0.0, w) * max(0.0, h) / a.area if a.area > 0 else 0.0
 
 
 def _label_layout(

@@ -119,11 +119,6 @@ def iou_matrix(a: Sequence[Box], b: Sequence[Box]) -> np.ndarray:
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
-def _intersect(a: Box, b: Box) -> bool:
-    """Whether two boxes share any area."""
-    return min(a[2], b[2]) > max(a[0], b[0]) and min(a[3], b[3]) > max(a[1], b[1])
-
-
 class IoUTracker:
     """Tracks lumen boxes across frames; ids are never reused within a stream (until :meth:`reset`)."""
 
@@ -204,7 +199,7 @@ class IoUTracker:
         if not mine.active or mine.label is None:
             return False
         for k, other in enumerate(self._tracks):
-            if k == i or not other.active or other.label is None or k in matched or _intersect(mine.box, other.box):
+            if k == i or not other.active or other.label is None or k in matched or mine.box.overlap(other.box) > 0.0:
                 continue
             cx, cy = other.box.center
             if box.x0 <= cx <= box.x1 and box.y0 <= cy <= box.y1:

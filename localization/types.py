@@ -34,6 +34,12 @@ class Box(NamedTuple):
     def area(self) -> float:
         return max(0.0, float(self.x1 - self.x0)) * max(0.0, float(self.y1 - self.y0))
 
+    def overlap(self, other: Box) -> float:
+        """The area this box shares with ``other`` (0 when they are apart)."""
+        w = min(self.x1, other.x1) - max(self.x0, other.x0)
+        h = min(self.y1, other.y1) - max(self.y0, other.y0)
+        return max(0.0, float(w)) * max(0.0, float(h))
+
 
 @dataclass(frozen=True)
 class Track:
