@@ -44,9 +44,10 @@ the parent's branching point before it does.
 The defaults were chosen on the nominal anatomy and anatomies 101-106 in closed loop (evaluation
 anatomies, so the scripted policy's numbers there are not held-out in the strict sense; it has no
 learned parameters, and anatomies 21-26, among the PPO training anatomies, were never used for it).
-With the localizer of session 20 (module B's side-opening and hand-over rules,
-:mod:`localization.association`) it reaches 98.6, 96.4 and 97.1 % on 101-110 at seeds 0, 1, 2, 97.9 and
-94.3 % on 111-120 at seeds 0 and 1, 96.4 % on 51-60 and 89.3 % on 21-26 (SPL 0.82-0.92; README,
+With the localizer of session 21 (module D folds a held switch's frames into its proposal,
+:mod:`localization.switch`, after session 20's side-opening and hand-over rules of
+:mod:`localization.association`) it reaches 99.3, 97.1 and 96.4 % on 101-110 at seeds 0, 1, 2, 95.7 and
+95.0 % on 111-120 at seeds 0 and 1, 97.1 % on 51-60 and 95.2 % on 21-26 (SPL 0.87-0.92; README,
 Status). The figures from here on are earlier code's. Held out, on 21-26 (``python -m agents.evaluate --policy scripted --anatomies 21-26``), it reaches
 76.2 % of the 14 targets, against 97.9, 95.7 and 95.0 % on 101-110 at seeds 0, 1, 2; on the
 validation anatomies 51-60, held out for it too, 91.4 % (``--anatomies 51-60``); on anatomies 111-120,

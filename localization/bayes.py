@@ -371,14 +371,19 @@ class TopologicalFilter:
             return 1.0
         return min(abs(expansion) / self.expansion_unit, self.max_weight)
 
-    def propose(self, obs: Observation, direction: Direction, expansion: float | None = None) -> np.ndarray:
+    def propose(self, obs: Observation, direction: Direction, expansion: float | None = None,
+                prior: np.ndarray | None = None) -> np.ndarray:
         """The posterior this frame would give, without committing it (module D may hold it).
 
         ``expansion``: the flow's relative scale change over the frame (:mod:`localization.flow`); the
         step then counts as :meth:`weight` frames: transition ``I + w (T - I)``, likelihood ``P(Z|k)^w``.
+        ``prior``: the belief to update instead of the committed one (module D folds the frames of a
+        held switch into its proposal); the observation is still read relative to the committed
+        location, where the labels were given.
         """
         w = self.weight(expansion)
-        predicted = self._belief + w * (self._belief @ self._transition[direction] - self._belief)
+        belief = self._belief if prior is None else np.asarray(prior, dtype=np.float64)
+        predicted = belief + w * (belief @ self._transition[direction] - belief)
         posterior = predicted * self.likelihood(obs, direction) ** w
         return posterior / posterior.sum()
 

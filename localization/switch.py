@@ -5,9 +5,10 @@ compared with I_last, the last frame with a different number of active tracked l
 forward switch (into a child) the last frame with at least two active lumens, before a backward switch
 (to the parent) the last frame with exactly one. A siamese network scores how different they are. Above
 the threshold the switch is accepted at once. Otherwise the probability update is put on hold for
-``n_f`` frames (the estimate keeps the previous belief, and the filter does not update); on the
-``n_f``-th frame after I_change the switch is accepted if the number of active lumens is the same as in
-I_change, and rejected otherwise (the previous belief and location are kept). ``n_f = 10`` as in the
+``n_f`` frames (the estimate keeps the previous belief, while each frame's evidence is folded into the
+held proposal, see "Evidence during the hold" below); on the ``n_f``-th frame after I_change the
+switch is accepted if the number of active lumens is the same as in I_change, and rejected otherwise
+(the previous belief and location are kept). ``n_f = 10`` as in the
 paper, the recount rule below, and the threshold were chosen on training sequences with
 ``python -m localization.tuning --data data/sim/train --stage switch``.
 
@@ -43,6 +44,33 @@ Choices where the paper is vague, and why:
   real switches there. ``recount="class"`` (the default, chosen on the training sequences with
   ``python -m localization.tuning --stage switch``) compares what the network itself tells apart:
   no lumen, one lumen, several lumens. ``recount="count"`` is the paper's exact rule.
+* **Evidence during the hold.** The paper puts "the probability update on hold"; read literally, the
+  frames of the hold are lost and only the ``n_f``-th is recounted. In closed loop that let through a
+  switch the hold itself had refuted (anatomy 25, the scripted policy, the scope in RMB): the right
+  upper lobe's small far orifice was missed for eight frames, BI's entry was proposed and held, the
+  orifice was back, labelled TriRUL, on eight of the ten frames of the hold and missed again on the
+  tenth; the recount matched, the estimate ran a level ahead, and every target past BI was lost. The
+  hold therefore delays the commit, not the filter: each held frame's evidence is folded into the
+  held proposal (:meth:`~localization.bayes.TopologicalFilter.propose` with ``prior``, read relative
+  to the committed location, where the labels were given), and what the recount releases is that
+  proposal, which may by then point back at the current location. The estimate shown during the
+  hold is still the previous one. Scripted policy, seed 0 (``python -m agents.evaluate --policy
+  scripted --anatomies A``), against the literal hold: 21-26 75 -> 80 of 84 (all five of anatomy 25's
+  targets past BI), 111-120 137 -> 134 and at seed 1 132 -> 133, 101-110 138 -> 139, 51-60 135 -> 136.
+  The three lost on 111-120 are entries into TriLUL held at its carina, where the tip bends and the
+  flow reads backward on single frames: module C takes such a frame as "no entry", and folded in, a
+  few of them pulled the held proposal back to LMB (anatomies 111 and 113 to LB4+5 and LB1+2).
+  Replayed (``python -m localization.evaluate --data data/sim/test data/sim/train data/sim/switch``),
+  the test and switch sequences do not change and one training sequence moves by one frame (BT+D
+  90.8 -> 90.7 %). Tried and not kept: keeping the literal hold but recounting it as a whole (rejected
+  when on more than half of its frames the labelled active lumens were not of I_change's class, and
+  the refuted node's mass then given back to the current location, since left in place the same
+  evidence proposed the switch again on the next frame and the network passed it): 21-26 80, 111-120
+  135 and at seed 1 131 (the labels of a multi-lumen scene change during a hold, and right entries into
+  TriLUL were refuted). Counting every active lumen there instead of the labelled ones, the right upper
+  lobe's unlabelled orifice flickering at the edge of the view refuted the entry into RMB (anatomy 116
+  to TriRUL); giving the mass back on every rejection lost four of anatomy 116's targets that way
+  (111-120: 132 of 140).
 * **Forward or backward** is read from the proposal itself (the proposed node is a descendant of
   S_{t-1} or not) rather than from the flow of that one frame, since the proposal is what is verified.
 * **No I_last yet** (e.g. no frame with two lumens was ever seen) means there is nothing to compare
@@ -235,11 +263,24 @@ class SwitchVerifier:
         self._pending = _Pending(proposal=np.array(proposal, dtype=np.float64), n_active=n_active)
         return None
 
-    def wait(self, n_active: int) -> np.ndarray | None:
-        """One more frame of a held switch. None while holding and when the switch is rejected; on the
-        ``n_f``-th frame after I_change, the held proposal if the active lumen count is still I_change's."""
+    @property
+    def held(self) -> np.ndarray:
+        """The proposal on hold (a copy)."""
         if self._pending is None:
             raise RuntimeError("no switch is on hold")
+        return self._pending.proposal.copy()
+
+    def wait(self, n_active: int, proposal: np.ndarray | None = None) -> np.ndarray | None:
+        """One more frame of a held switch. None while holding and when the switch is rejected; on the
+        ``n_f``-th frame after I_change, the held proposal if the active lumen count is still I_change's.
+
+        ``proposal``: the held proposal with this frame's evidence folded in; it replaces the one held
+        (see "Evidence during the hold" in the module docstring).
+        """
+        if self._pending is None:
+            raise RuntimeError("no switch is on hold")
+        if proposal is not None:
+            self._pending.proposal = np.array(proposal, dtype=np.float64)
         self._pending.waited += 1
         if self._pending.waited < self.n_f:
             return None

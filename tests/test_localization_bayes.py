@@ -227,6 +227,16 @@ def test_leaf_and_root_keep_their_mass(tree):
     assert f.belief[tree.index("TRA")] == 1.0
 
 
+def test_a_proposal_from_another_prior_reads_the_labels_at_the_committed_location(tree):
+    f = TopologicalFilter(tree, **FAST)
+    committed = f.belief
+    held = np.eye(len(tree.nodes))[tree.index("LMB")] * 0.6 + committed * 0.4
+    # Both main bronchi in view: from TRA (where the labels were given) that is its branching point.
+    updated = f.propose(obs(["LMB", "RMB"]), FWD, prior=held)
+    assert np.array_equal(f.belief, committed)
+    assert updated[tree.index("TRA")] > held[tree.index("TRA")] and updated.argmax() == tree.index("TRA")
+
+
 def test_commit_rejects_invalid_beliefs(tree):
     f = TopologicalFilter(tree)
     for bad in (np.full(15, np.nan), np.zeros(15), -np.ones(15), np.ones(3)):

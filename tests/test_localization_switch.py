@@ -97,6 +97,17 @@ def test_hold_then_reject_if_the_count_changed():
     assert results == [None] * 10 and not v.pending
 
 
+def test_the_proposal_released_is_the_one_updated_through_the_hold():
+    v = SwitchVerifier(untrained=True, threshold=1.0, n_f=3)
+    v.record(A, 2)
+    assert v.check(PROPOSAL, True, B, 1) is None and np.array_equal(v.held, PROPOSAL)
+    updated = [np.eye(15)[k] for k in (1, 0, 0)]  # the evidence of the hold pulled it back to TRA
+    results = [v.wait(1, p) for p in updated]
+    assert results[:2] == [None, None] and np.array_equal(results[2], updated[2])
+    with pytest.raises(RuntimeError, match="no switch"):
+        v.held
+
+
 @pytest.mark.parametrize("recount, accepted", [("count", False), ("class", True)])
 def test_recount_by_exact_count_or_by_one_versus_several(recount, accepted):
     # Entered with three of the child's orifices in view; ten frames later two are: the same view
@@ -178,3 +189,18 @@ def test_pipeline_rejects_a_switch_the_lumen_count_does_not_confirm():
     assert any(e.switch_pending for e in held) and all(e.node == "TRA" for e in held)
     # ...where A+B+C alone follows it into LMB.
     assert any(e.node == "LMB" for e in run(BronchoTop(use_switch_verification=False, **FAST), frames))
+
+
+def test_evidence_seen_during_the_hold_is_folded_into_the_held_switch():
+    # The right lumen is missed long enough to propose LMB, comes back for most of the hold, and is
+    # missed again on the n_f-th frame: the one-lumen count then matches I_change's, but the frames of
+    # the hold showed the branching point again, so what is released points at TRA.
+    pattern = [True] * 10 + [False] * 3 + [True] * 8 + [False] + [True] * 5
+    frames = []
+    for k, two in enumerate(pattern):
+        frame, _ = synthetic_frame(lumens=CARINA if two else CARINA[:1], seed=3, noise_seed=100 + k)
+        frames.append(warp(frame, 1.02**k))
+    held = run(BronchoTop(verifier=SwitchVerifier(untrained=True, threshold=1.0, n_f=10), **FAST), frames)
+    pending = [i for i, e in enumerate(held) if e.switch_pending]
+    assert pending, "the missed lumen should have proposed a switch"
+    assert not held[pending[-1] + 1].switch_pending and all(e.node == "TRA" for e in held)
