@@ -153,14 +153,20 @@ FAST = {"min_hits": 1, "filter_params": {"p_forward": 0.1, "p_backward": 0.1, "m
                                          "miss_backward": 0.2}}
 
 
-def carina_then_left_lumen(n_two=10, n_one=14, back_after=None):
-    """Approach the carina (zooming in) with two lumens, then the right one leaves the view."""
+def carina_frames(both_in_view):
+    """Approach the carina (zooming in), frame k showing both lumens or the left one alone."""
     frames = []
-    for k in range(n_two + n_one):
-        two = k < n_two or (back_after is not None and k >= n_two + back_after)
+    for k, two in enumerate(both_in_view):
         frame, _ = synthetic_frame(lumens=CARINA if two else CARINA[:1], seed=3, noise_seed=100 + k)
         frames.append(warp(frame, 1.02**k))
     return frames
+
+
+def carina_then_left_lumen(n_two=10, n_one=14, back_after=None):
+    """Approach the carina with two lumens, then the right one leaves the view (and comes back
+    ``back_after`` frames later)."""
+    return carina_frames([k < n_two or (back_after is not None and k >= n_two + back_after)
+                          for k in range(n_two + n_one)])
 
 
 def run(localizer, frames):
@@ -195,11 +201,7 @@ def test_evidence_seen_during_the_hold_is_folded_into_the_held_switch():
     # The right lumen is missed long enough to propose LMB, comes back for most of the hold, and is
     # missed again on the n_f-th frame: the one-lumen count then matches I_change's, but the frames of
     # the hold showed the branching point again, so what is released points at TRA.
-    pattern = [True] * 10 + [False] * 3 + [True] * 8 + [False] + [True] * 5
-    frames = []
-    for k, two in enumerate(pattern):
-        frame, _ = synthetic_frame(lumens=CARINA if two else CARINA[:1], seed=3, noise_seed=100 + k)
-        frames.append(warp(frame, 1.02**k))
+    frames = carina_frames([True] * 10 + [False] * 3 + [True] * 8 + [False] + [True] * 5)
     held = run(BronchoTop(verifier=SwitchVerifier(untrained=True, threshold=1.0, n_f=10), **FAST), frames)
     pending = [i for i, e in enumerate(held) if e.switch_pending]
     assert pending, "the missed lumen should have proposed a switch"
