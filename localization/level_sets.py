@@ -56,7 +56,19 @@ K-means boxes but replacing one by the level-set boxes when two or more of these
 their area; scratch, session 19): on the test sequences precision / recall 85.7 / 87.0 % and BT / BT+D
 94.3 / 93.4 % (test07, RLL7, 83.3 % for BT+D); in closed loop 30 of the first 46 of the 27-50 episodes
 (the K-means code: 32 of 48), RB4+5 still turning into RLL7 at 37, 38 and 44, so the blob is not the
-whole of that failure. So
+whole of that failure. Keeping the K-means detector's lumens and only re-boxing each one (scratch,
+session 22): each K-means box replaced by the best-scoring selected candidate that nests with it
+(intersection above 0.6 of the smaller box; the K-means box kept where none does), so that the lumens,
+their number and their places stay the paper's: precision / recall 90.7 / 89.4 % on the test sequences
+(every second frame; 87.7 / 92.3 % on the training and switch sequences, where that rule was picked
+among some twenty variants, against K-means 81.8 / 86.1 %). The localizer loses even so: BT / BT+D
+86.2 / 88.3 % on the test sequences (K-means 94.8 / 95.0) and 74.3 / 74.9 % on the training and switch
+sequences (87.7 / 87.7), test02 at 64.2 % again. A lumen's best-scoring level flips between its whole dark
+region and its core from one frame to the next, the box jumps below the tracker's IoU of 0.3, and
+track and label are lost (test02 entering RMB: RMB's core came back as a new track and, with TriRUL's
+piece beside it, took the trachea's labels LMB and RMB). So tighter boxes need, first, a tracker that
+follows a lumen through such jumps (the containment rule that :mod:`localization.tracking` tried is
+one way; it was not kept with the K-means boxes), and
 :class:`~localization.pipeline.BronchoTop` keeps the paper's K-means detector until the downstream
 modules are checked (and if need be re-tuned on the training sequences) with these boxes.
 

@@ -127,7 +127,8 @@ class BronchoTop:
         # were given at (two or more active lumens, not all inside one child of it).
         branching = obs.n_active >= 2 and entered_child(self.tree, self.filter.node, obs.active_labels) is None
         if self.verifier is not None and self.verifier.pending:
-            updated = self.filter.propose(obs, direction, expansion, prior=self.verifier.held)
+            updated = (self.filter.propose(obs, direction, expansion, prior=self.verifier.held)
+                       if self.verifier.folds(direction) else None)
             belief = self.verifier.wait(obs.n_active, updated)
         else:
             belief = self.filter.propose(obs, direction, expansion)

@@ -5,8 +5,9 @@ compared with I_last, the last frame with a different number of active tracked l
 forward switch (into a child) the last frame with at least two active lumens, before a backward switch
 (to the parent) the last frame with exactly one. A siamese network scores how different they are. Above
 the threshold the switch is accepted at once. Otherwise the probability update is put on hold for
-``n_f`` frames (the estimate keeps the previous belief, while each frame's evidence is folded into the
-held proposal, see "Evidence during the hold" below); on the ``n_f``-th frame after I_change the
+``n_f`` frames (the estimate keeps the previous belief, while each frame's evidence, but that of a
+backward frame during a forward hold, is folded into the held proposal, see "Evidence during the hold"
+below); on the ``n_f``-th frame after I_change the
 switch is accepted if the number of active lumens is the same as in I_change, and rejected otherwise
 (the previous belief and location are kept). ``n_f = 10`` as in the
 paper, the recount rule below, and the threshold were chosen on training sequences with
@@ -71,6 +72,16 @@ Choices where the paper is vague, and why:
   lobe's unlabelled orifice flickering at the edge of the view refuted the entry into RMB (anatomy 116
   to TriRUL); giving the mass back on every rejection lost four of anatomy 116's targets that way
   (111-120: 132 of 140).
+  Because of the entries into TriLUL pulled back that way (session 22), a backward frame is not
+  folded into a held forward switch (:meth:`SwitchVerifier.folds`); it still counts towards ``n_f``,
+  and after the hold it is evidence like any other. Forward frames are folded into a held backward
+  switch: leaving them out too (tried: a frame moving against either kind of
+  hold left out) released a backward switch to TRA that the forward frames of its hold had refuted,
+  the scope at TriLUL's carina (anatomy 104 to LB1+2 at seed 1, lost). Scripted policy against
+  folding every frame: seed 0, 111-120 134 -> 135 (113 to LB4+5 won), 51-60 136 -> 135 (53 to LB9+10
+  lost: it had been reached with the estimate at TRA since TriLLB, and now the estimate names TriLUL
+  there), 101-110 139 and 21-26 80 unchanged; seed 1, 101-110 136 and 111-120 133 unchanged; PPO
+  unchanged on 111-120 at seed 1 (126). The recorded sequences replay identically to the frame.
 * **Forward or backward** is read from the proposal itself (the proposed node is a descendant of
   S_{t-1} or not) rather than from the flow of that one frame, since the proposal is what is verified.
 * **No I_last yet** (e.g. no frame with two lumens was ever seen) means there is nothing to compare
@@ -101,6 +112,7 @@ import torch
 from torch import nn
 
 from localization.checkpoints import read_checkpoint
+from localization.types import Direction
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "siamese.pt"
 CHECKPOINT_FORMAT = "bronchotop-siamese-v1"
@@ -180,6 +192,7 @@ def load_checkpoint(path: str | Path) -> tuple[SiameseNet, float]:
 class _Pending:
     proposal: np.ndarray
     n_active: int
+    forward: bool
     waited: int = 0
 
 
@@ -260,7 +273,7 @@ class SwitchVerifier:
         reference = self._last_multi if forward else self._last_single
         if reference is not None and self.score(gray, reference) > self.threshold:
             return proposal
-        self._pending = _Pending(proposal=np.array(proposal, dtype=np.float64), n_active=n_active)
+        self._pending = _Pending(np.array(proposal, dtype=np.float64), n_active, forward)
         return None
 
     @property
@@ -269,6 +282,13 @@ class SwitchVerifier:
         if self._pending is None:
             raise RuntimeError("no switch is on hold")
         return self._pending.proposal.copy()
+
+    def folds(self, direction: Direction) -> bool:
+        """Whether a frame moving in ``direction`` adds its evidence to the switch on hold: every frame
+        does but a backward one during a forward hold (see "Evidence during the hold")."""
+        if self._pending is None:
+            raise RuntimeError("no switch is on hold")
+        return not (self._pending.forward and direction == Direction.BACKWARD)
 
     def wait(self, n_active: int, proposal: np.ndarray | None = None) -> np.ndarray | None:
         """One more frame of a held switch. None while holding and when the switch is rejected; on the

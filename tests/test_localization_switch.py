@@ -9,6 +9,7 @@ import torch
 from localization.pipeline import BronchoTop
 from localization.switch import SiameseNet, SwitchVerifier, load_checkpoint, preprocess, save_checkpoint, untrained_net
 from localization.synthetic import CARINA, synthetic_frame, warp
+from localization.types import Direction
 
 RNG = np.random.default_rng(0)
 A = RNG.integers(0, 256, (64, 64), dtype=np.uint8)
@@ -108,6 +109,18 @@ def test_the_proposal_released_is_the_one_updated_through_the_hold():
         v.held
 
 
+def test_only_backward_frames_during_a_forward_hold_are_left_out_of_it():
+    v = SwitchVerifier(untrained=True, threshold=1.0)
+    with pytest.raises(RuntimeError, match="no switch"):
+        v.folds(Direction.FORWARD)
+    v.record(A, 2)
+    assert v.check(PROPOSAL, True, B, 1) is None
+    assert [v.folds(d) for d in Direction] == [d != Direction.BACKWARD for d in Direction]
+    v.reset()
+    assert v.check(PROPOSAL, False, B, 2) is None  # backward, no single-lumen reference: held
+    assert all(v.folds(d) for d in Direction)
+
+
 @pytest.mark.parametrize("recount, accepted", [("count", False), ("class", True)])
 def test_recount_by_exact_count_or_by_one_versus_several(recount, accepted):
     # Entered with three of the child's orifices in view; ten frames later two are: the same view
@@ -153,12 +166,14 @@ FAST = {"min_hits": 1, "filter_params": {"p_forward": 0.1, "p_backward": 0.1, "m
                                          "miss_backward": 0.2}}
 
 
-def carina_frames(both_in_view):
-    """Approach the carina (zooming in), frame k showing both lumens or the left one alone."""
-    frames = []
+def carina_frames(both_in_view, zoom=None):
+    """Approach the carina (zooming in by 2 % a frame, or by ``zoom[k]`` on frame k: below 1 the view
+    contracts, as when the scope retracts), frame k showing both lumens or the left one alone."""
+    frames, scale = [], 1.0
     for k, two in enumerate(both_in_view):
         frame, _ = synthetic_frame(lumens=CARINA if two else CARINA[:1], seed=3, noise_seed=100 + k)
-        frames.append(warp(frame, 1.02**k))
+        frames.append(warp(frame, scale))
+        scale *= 1.02 if zoom is None else zoom[k]
     return frames
 
 
@@ -206,3 +221,15 @@ def test_evidence_seen_during_the_hold_is_folded_into_the_held_switch():
     pending = [i for i, e in enumerate(held) if e.switch_pending]
     assert pending, "the missed lumen should have proposed a switch"
     assert not held[pending[-1] + 1].switch_pending and all(e.node == "TRA" for e in held)
+
+
+def test_backward_frames_are_not_folded_into_a_held_forward_switch():
+    # The right lumen leaves the view and LMB's entry is held; for eight frames of the hold the view
+    # contracts (the flow reads backward, as when the tip bends at a carina). Folded in, those frames
+    # move the held mass back to the parent and the recount releases TRA; skipped, the entry is released.
+    zoom = [1.02] * 13 + [1 / 1.02] * 8 + [1.02] * 12
+    frames = carina_frames([True] * 10 + [False] * 23, zoom)
+    held = run(BronchoTop(verifier=SwitchVerifier(untrained=True, threshold=1.0, n_f=10), **FAST), frames)
+    pending = [i for i, e in enumerate(held) if e.switch_pending]
+    assert pending and [e.direction.value for e in held[14:22]] == ["backward"] * 8
+    assert pending == list(range(pending[0], pending[0] + 10)) and held[pending[-1] + 1].node == "LMB"
