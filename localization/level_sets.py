@@ -63,8 +63,8 @@ their number and their places stay the paper's: precision / recall 90.7 / 89.4 %
 (every second frame; 87.7 / 92.3 % on the training and switch sequences, where that rule was picked
 among some twenty variants, against K-means 81.8 / 86.1 %). The localizer loses even so: BT / BT+D
 86.2 / 88.3 % on the test sequences (K-means 94.8 / 95.0) and 74.3 / 74.9 % on the training and switch
-sequences (87.7 / 87.7), test02 at 64.2 % again. A lumen's best-scoring level flips between its whole dark
-region and its core from one frame to the next, the box jumps below the tracker's IoU of 0.3, and
+sequences (87.7 / 87.7), test02 at 64.2 % again. A lumen's best-scoring level flips between its
+whole dark region and its core from one frame to the next, the box jumps below the tracker's IoU of 0.3, and
 track and label are lost (test02 entering RMB: RMB's core came back as a new track and, with TriRUL's
 piece beside it, took the trachea's labels LMB and RMB). So tighter boxes need, first, a tracker that
 follows a lumen through such jumps (the containment rule that :mod:`localization.tracking` tried is

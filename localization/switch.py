@@ -6,12 +6,11 @@ forward switch (into a child) the last frame with at least two active lumens, be
 (to the parent) the last frame with exactly one. A siamese network scores how different they are. Above
 the threshold the switch is accepted at once. Otherwise the probability update is put on hold for
 ``n_f`` frames (the estimate keeps the previous belief, while each frame's evidence, but that of a
-backward frame during a forward hold, is folded into the held proposal, see "Evidence during the hold"
-below); on the ``n_f``-th frame after I_change the
-switch is accepted if the number of active lumens is the same as in I_change, and rejected otherwise
-(the previous belief and location are kept). ``n_f = 10`` as in the
-paper, the recount rule below, and the threshold were chosen on training sequences with
-``python -m localization.tuning --data data/sim/train --stage switch``.
+backward frame during a forward hold, is folded into the held proposal, see "Evidence during the
+hold" below); on the ``n_f``-th frame after I_change the switch is accepted if the number of active
+lumens is the same as in I_change, and rejected otherwise (the previous belief and location are
+kept). ``n_f = 10`` as in the paper, the recount rule below, and the threshold were chosen on
+training sequences with ``python -m localization.tuning --data data/sim/train --stage switch``.
 
 History, because module D is the weakest part of the pipeline. With the paper's training pairs (one
 lumen against several) the network told the two apart at a balanced accuracy of 0.62 on held-out frames
@@ -75,9 +74,9 @@ Choices where the paper is vague, and why:
   Because of the entries into TriLUL pulled back that way (session 22), a backward frame is not
   folded into a held forward switch (:meth:`SwitchVerifier.folds`); it still counts towards ``n_f``,
   and after the hold it is evidence like any other. Forward frames are folded into a held backward
-  switch: leaving them out too (tried: a frame moving against either kind of
-  hold left out) released a backward switch to TRA that the forward frames of its hold had refuted,
-  the scope at TriLUL's carina (anatomy 104 to LB1+2 at seed 1, lost). Scripted policy against
+  switch: leaving them out too (tried: a frame moving against either kind of hold left out) released
+  a backward switch to TRA that the forward frames of its hold had refuted, the scope at TriLUL's
+  carina (anatomy 104 to LB1+2 at seed 1, lost). Scripted policy against
   folding every frame: seed 0, 111-120 134 -> 135 (113 to LB4+5 won), 51-60 136 -> 135 (53 to LB9+10
   lost: it had been reached with the estimate at TRA since TriLLB, and now the estimate names TriLUL
   there), 101-110 139 and 21-26 80 unchanged; seed 1, 101-110 136 and 111-120 133 unchanged; PPO
@@ -273,7 +272,8 @@ class SwitchVerifier:
         reference = self._last_multi if forward else self._last_single
         if reference is not None and self.score(gray, reference) > self.threshold:
             return proposal
-        self._pending = _Pending(np.array(proposal, dtype=np.float64), n_active, forward)
+        self._pending = _Pending(proposal=np.array(proposal, dtype=np.float64), n_active=n_active,
+                                 forward=forward)
         return None
 
     @property
