@@ -1,7 +1,7 @@
 """Per-frame latency of BronchoTop's stages and of every localizer, on one CPU core, at 256x256.
 
     python -m benchmarks.localization [--data DIR ...] [--json PATH] [--frames N] [--repeat R]
-                                      [--detector kmeans|levelset]
+                                      [--detector kmeans|levelset|refit]
 
 The process is pinned to one core (``os.sched_setaffinity``) with one torch and one OpenCV thread, so
 the numbers are those of a single core whatever the machine. Frames are the first ``--frames`` frames of
@@ -13,15 +13,15 @@ times; the first pass is a warm-up and is not counted.
 Reported: the median milliseconds of each BronchoTop stage (:attr:`BronchoTop.timings`) and of the whole
 ``update`` for BT (A+B+C) and BT+D (A+B+C+D), against the 3 ms per frame target, and the median
 ``update`` of the baselines B1-B3 and B4, with module A's detector for BT, BT+D and B1-B3 chosen by
-``--detector`` (``kmeans``, the paper's, by default; ``levelset``, :mod:`localization.level_sets`). BT+D and B4 use their trained weights when present and
-otherwise randomly initialised networks of the same architecture (marked ``untrained``; the cost is
+``--detector`` (``kmeans``, the paper's, by default; ``levelset`` and ``refit``,
+:mod:`localization.level_sets`). BT+D and B4 use their trained weights when present and otherwise randomly initialised networks of the same architecture (marked ``untrained``; the cost is
 the same, the decisions, and so how often the verifier runs, are not).
 
 Writes JSON (default ``benchmarks/results/localization.json``)::
 
     {"format": "bronchotop-benchmark-v1", "cpu": core, "torch_threads": 1, "opencv_threads": 1,
      "frame_size": [256, 256], "frames": n, "repeat": r, "source": "synthetic" or [dirs],
-     "target_ms": 3.0, "detector": "kmeans" | "levelset",
+     "target_ms": 3.0, "detector": "kmeans" | "levelset" | "refit",
      "methods": {name: {"median_ms": ms, "p90_ms": ms, "weights": "trained" | "untrained" | null,
                         "stages_ms": {stage: median ms} (BT and BT+D only),
                         "meets_target": bool (BT and BT+D only)}}}

@@ -86,7 +86,8 @@ class BronchoscopyEnv(gym.Env):
     ``appearance`` (randomized light, optics, sensor and mucosa: "none", "mild", "strong", "LEVEL:FACTOR,..."
     or an :class:`envs.appearance.AppearanceConfig`; drawn at reset; default "none" = the nominal frames),
     ``detector`` (module A of the topological observation's localizer, :mod:`localization.detectors`:
-    "kmeans", the paper's and the default, or "levelset", the learned one with its shipped weights).
+    "kmeans", the paper's and the default, "levelset", the learned one with its shipped weights, or "refit",
+    the K-means lumens boxed by the learned one).
 
     ## Version history
     - v0: first release (default observation ``topological``).

@@ -69,8 +69,8 @@ def add_policy_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--localize", action="store_true",
                    help="run the localizer with the oracle or random policy too (they ignore it), to measure its accuracy")
     p.add_argument("--detector", default="kmeans", choices=DETECTORS,
-                   help="the localizer's lumen detector (module A): kmeans (default, the paper's) or levelset "
-                        "(learned, localization/level_sets.py)")
+                   help="the localizer's lumen detector (module A): kmeans (default, the paper's), levelset "
+                        "(learned) or refit (K-means lumens, level-set boxes; both localization/level_sets.py)")
 
 
 def episode_observation(policy: str, localize: bool) -> str:

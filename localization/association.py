@@ -313,13 +313,14 @@ def associate(
 
 def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
     """The labels when the one lumen in view is unlabelled and lies inside the last box of the one lost
-    labelled track that holds it (see HAND_OVER_INSIDE): that track's label moves to it. Else None."""
+    labelled track that holds it (see HAND_OVER_INSIDE; tracking anchors, :class:`~localization.types.Track`):
+    that track's label moves to it. Else None."""
     active = [t for t in tracks if t.active]
     if len(active) != 1 or active[0].label is not None:
         return None
     lone = active[0]
-    inside = lone.box.area * HAND_OVER_INSIDE
-    hosts = [t for t in tracks if not t.active and t.label is not None and lone.box.overlap(t.box) >= inside]
+    inside = lone.anchor.area * HAND_OVER_INSIDE
+    hosts = [t for t in tracks if not t.active and t.label is not None and lone.anchor.overlap(t.anchor) >= inside]
     if len(hosts) != 1:
         return None
     return {**{t.id: t.label for t in tracks}, hosts[0].id: None, lone.id: hosts[0].label}

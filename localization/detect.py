@@ -1,6 +1,6 @@
 """Command line: detect lumens in image files with BronchoTop's module-A detector.
 
-    python -m localization.detect IMAGE [IMAGE ...] [--detector kmeans|levelset]
+    python -m localization.detect IMAGE [IMAGE ...] [--detector kmeans|levelset|refit]
 
 Prints one JSON object mapping each file name, as given, to its lumen boxes ``[x0, y0, x1, y1]`` in
 that image's pixels (half-open, largest lumen first). Any image size; black round or octagonal masks
@@ -49,7 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...; any size)")
     parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
                         help="kmeans (default): the paper's darkest K-means cluster; levelset: learned level-set "
-                        "components (localization.level_sets)")
+                        "components; refit: the K-means lumens boxed by their best level-set component "
+                        "(both localization.level_sets)")
     parser.add_argument("--indent", type=int, default=None, help="indent the JSON by this many spaces")
     args = parser.parse_args(argv)
 

@@ -302,6 +302,11 @@ class LumenDetector:
         """Lumen boxes of an RGB uint8 frame, in its pixels, in order of decreasing area."""
         return self.detect_gray(to_gray(frame))
 
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        """The boxes of :meth:`detect_gray`, each its own tracking anchor."""
+        boxes = self.detect_gray(gray)
+        return boxes, boxes
+
     def detect_gray(self, gray: np.ndarray) -> list[Box]:
         """Lumen boxes of a uint8 grayscale image (the pipeline converts once and reuses the image)."""
         h, w = gray.shape

@@ -1,4 +1,5 @@
-"""Module A's detectors by name, for the command lines: ``kmeans`` (the paper's) and ``levelset`` (learned)."""
+"""Module A's detectors by name, for the command lines: ``kmeans`` (the paper's), ``levelset`` (learned) and
+``refit`` (the paper's lumens, learned boxes)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ from pathlib import Path
 from localization.detection import LumenDetector
 from localization.types import Detector
 
-DETECTORS = ("kmeans", "levelset")
+DETECTORS = ("kmeans", "levelset", "refit")
 """``kmeans``: :class:`~localization.detection.LumenDetector`, BronchoTop's default; ``levelset``:
-:class:`~localization.level_sets.LevelSetDetector`."""
+:class:`~localization.level_sets.LevelSetDetector`; ``refit``: :class:`~localization.level_sets.RefitDetector`."""
 
 
 def check_detector(name: str) -> str:
@@ -20,18 +21,18 @@ def check_detector(name: str) -> str:
 
 
 def make_detector(name: str, weights: str | Path | None = None) -> Detector:
-    """The detector called ``name``; ``weights`` (a lumen scorer ``.npz``) only for ``levelset``.
+    """The detector called ``name``; ``weights`` (a lumen scorer ``.npz``) only for ``levelset`` and ``refit``.
 
     Raises ValueError, one line, for an unknown name, weights given to ``kmeans``, or a missing or
     unreadable weights file.
     """
     if check_detector(name) == "kmeans":
         if weights is not None:
-            raise ValueError("--detector-weights is for --detector levelset")
+            raise ValueError("--detector-weights is for --detector levelset or refit")
         return LumenDetector()
-    from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector
+    from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector, RefitDetector
 
     try:
-        return LevelSetDetector(weights if weights is not None else DEFAULT_WEIGHTS)
+        return (LevelSetDetector if name == "levelset" else RefitDetector)(weights if weights is not None else DEFAULT_WEIGHTS)
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from None

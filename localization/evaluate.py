@@ -427,10 +427,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cnn-weights", type=Path, metavar="PT", help="B4 weights (default localization/weights/cnn.pt)")
     parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
                         help="module A's detector for BT, BT+D, B1-B3 and the detection table: kmeans (default, the "
-                        "paper's darkest K-means cluster) or levelset (learned level-set components, "
-                        "localization.level_sets)")
+                        "paper's darkest K-means cluster), levelset (learned level-set components) or refit (the "
+                        "K-means lumens boxed by their best level-set component; both localization.level_sets)")
     parser.add_argument("--detector-weights", type=Path, metavar="NPZ",
-                        help="lumen scorer for --detector levelset (default localization/weights/lumen_scorer.npz)")
+                        help="lumen scorer for --detector levelset or refit (default localization/weights/lumen_scorer.npz)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for BT+D and B4 (default 1)")
     args = parser.parse_args(argv)
 

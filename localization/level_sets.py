@@ -56,21 +56,53 @@ K-means boxes but replacing one by the level-set boxes when two or more of these
 their area; scratch, session 19): on the test sequences precision / recall 85.7 / 87.0 % and BT / BT+D
 94.3 / 93.4 % (test07, RLL7, 83.3 % for BT+D); in closed loop 30 of the first 46 of the 27-50 episodes
 (the K-means code: 32 of 48), RB4+5 still turning into RLL7 at 37, 38 and 44, so the blob is not the
-whole of that failure. Keeping the K-means detector's lumens and only re-boxing each one (scratch,
-session 22): each K-means box replaced by the best-scoring selected candidate that nests with it
-(intersection above 0.6 of the smaller box; the K-means box kept where none does), so that the lumens,
-their number and their places stay the paper's: precision / recall 90.7 / 89.4 % on the test sequences
-(every second frame; 87.7 / 92.3 % on the training and switch sequences, where that rule was picked
-among some twenty variants, against K-means 81.8 / 86.1 %). The localizer loses even so: BT / BT+D
-86.2 / 88.3 % on the test sequences (K-means 94.8 / 95.0) and 74.3 / 74.9 % on the training and switch
-sequences (87.7 / 87.7), test02 at 64.2 % again. A lumen's best-scoring level flips between its
-whole dark region and its core from one frame to the next, the box jumps below the tracker's IoU of 0.3, and
-track and label are lost (test02 entering RMB: RMB's core came back as a new track and, with TriRUL's
-piece beside it, took the trachea's labels LMB and RMB). So tighter boxes need, first, a tracker that
-follows a lumen through such jumps (the containment rule that :mod:`localization.tracking` tried is
-one way; it was not kept with the K-means boxes), and
-:class:`~localization.pipeline.BronchoTop` keeps the paper's K-means detector until the downstream
-modules are checked (and if need be re-tuned on the training sequences) with these boxes.
+whole of that failure.
+
+**The paper's lumens with level-set boxes** (:class:`RefitDetector`, ``--detector refit``, session 23):
+each K-means lumen is boxed by the best-scoring candidate that nests with it and with no other K-means
+lumen (intersection above 0.6 of the smaller box; the K-means box stays where none does), so that the
+lumens, their number and their places stay the paper's detector's, which modules B-D were tuned on.
+The rule was picked on the training and switch sequences among some twenty variants (scratch; every
+second frame: 88.1 / 92.7 % there, K-means 81.8 / 86.1 %; only the kept candidates, as
+:class:`LevelSetDetector` keeps them, 87.5 / 92.2 %). On the 7 test sequences (``python -m
+localization.evaluate --data data/sim/test --detector refit``, all 5010 frames): precision / recall
+**91.1 / 89.7 %** (K-means 86.8 / 85.5), so the recall target of 90 % is still missed.
+
+Tracked on these boxes the localizer lost (BT+D 88.3 % on the test sequences, test02 64 %): a lumen's
+best level flips between its whole dark region and its core from one frame to the next, the box jumps
+below the tracker's IoU of 0.3, and track and label are lost. Hence each refitted box comes with its
+K-means box as tracking *anchor* (:meth:`RefitDetector.detect_anchored`): the tracker matches anchors
+(:class:`~localization.tracking.IoUTracker`), and so does module B's label hand-over, the other rule
+that asks whether a box is the same lumen as before; everything that asks where a lumen lies (the
+layout of the labels, the filter's centred lumen, the policies) reads the refitted box. A candidate
+nesting with two K-means lumens (the dark region around two bronchi) boxes neither: given to both, the
+two tracks had one box and module B labelled them as one (test04 61 %). With both rules, replayed: BT /
+BT+D **94.30 / 94.57 %** on the test sequences (K-means 94.76 / 95.03; test01 98.9 -> 95.5 %, where at
+LMB's branching point TriLUL's two orifices take other labels; test03 +0.1; the rest identical), 87.6 %
+on the training and switch sequences (87.7). In closed loop the refitted boxes lose: ``python -m
+agents.evaluate --policy scripted --anatomies 51-60 --detector refit`` reaches 131 of 140 targets (SPL
+0.86, localization 86.6 %) against K-means' 135 (0.88, 89.2 %): anatomy 53's TriRUL and RB4+5 won,
+57's LB1+2 and LB4+5 and four of 59's right-lung targets lost. And it costs: BT+D 3.8 ms a frame
+against 2.2 with K-means (``python -m benchmarks.localization --data data/sim/test --detector refit``
+and without, back to back; detection 2.8 against 1.2 ms), over the 3 ms target. Why (anatomy 59 to
+RLL7, reached in 716 steps instead of 375, localization 58 % instead of 89 %; traced with ``python -m
+envs.run --trace``): the scripted policy steers on the boxes, so the episode takes another course from
+the first frames; the entry into RMB is read 19 frames after the scope is there (K-means: 6 before),
+and then three times the entry into BI is read as one into TriRUL, each time corrected 40-60 frames
+later while the scope goes back and forth between RMB and BI. Module B's layouts, the filter's
+constants and the policies were chosen on K-means boxes. So BronchoTop keeps the K-means
+boxes until those are re-tuned on these.
+
+Tried on the way (scratch, every second test frame, against 90.8 / 89.5 % for the kept-candidates
+rule): a second perceptron choosing among a lumen's nested candidates, trained on the training, switch
+and closed-loop sequences to tell which match a ground-truth box, 90.8 / 89.5 %, trained to predict
+their IoU 89.8 / 88.5 %; the kept candidates nested in no K-means box added as lumens, 90.3 / 89.9 %
+at best; the scorer retrained with the 42 closed-loop sequences too (``python -m
+localization.train_detector --data data/sim/train data/sim/switch data/sim/closedloop``), 90.6 / 89.3
+%. Choosing each lumen's nested box by the truth (an oracle) would reach 94.6 / 93.3 %: the headroom
+is in the choice, but nothing tried tells it. Anchors also carry this module's own detector through
+its box jumps: its boxes anchored each to the K-means box it alone nests with gave BT+D 93.1 % on the
+test sequences (test02 64 -> 92 %), but 63 % on train02, for the reason below.
 
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
@@ -98,7 +130,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from localization.detection import field_of_view, kmeans_1d, to_gray
+from localization.detection import LumenDetector, field_of_view, kmeans_1d, to_gray
 from localization.types import Box
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lumen_scorer.npz"
@@ -287,3 +319,61 @@ class LevelSetDetector:
         sx, sy = cand.scale
         found = sorted((cand.boxes[i] for i in kept), key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
         return [Box(float(b[0]) * sx, float(b[1]) * sy, float(b[2]) * sx, float(b[3]) * sy) for b in found]
+
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        """The boxes of :meth:`detect_gray`, each its own tracking anchor."""
+        boxes = self.detect_gray(gray)
+        return boxes, boxes
+
+
+class RefitDetector:
+    """Module A, the paper's lumens with learned boxes (see the module docstring): each lumen of the
+    K-means detector (:class:`~localization.detection.LumenDetector`) is boxed by the best-scoring
+    level-set candidate that nests with it and with no other K-means lumen (their intersection above
+    ``refit`` of the smaller box); a lumen with none keeps its K-means box. Each K-means box is the
+    tracking anchor of its refitted box (:meth:`detect_anchored`). Not BronchoTop's default: closer to
+    the ground-truth boxes, but the localizer and the policies, tuned on K-means boxes, do worse in
+    closed loop with these (module docstring).
+
+    ``scorer`` as for :class:`LevelSetDetector`; ``kmeans`` defaults to the paper's detector as
+    BronchoTop uses it.
+    """
+
+    def __init__(self, scorer: LumenScorer | str | Path | None = None, *, refit: float = 0.6,
+                 kmeans: LumenDetector | None = None) -> None:
+        if not 0.0 < refit <= 1.0:
+            raise ValueError(f"refit must be in (0, 1], got {refit}")
+        self.scorer = scorer if isinstance(scorer, LumenScorer) else LumenScorer.load(scorer or DEFAULT_WEIGHTS)
+        self.options = dict(self.scorer.options)
+        self.refit = refit
+        self.kmeans = kmeans if kmeans is not None else LumenDetector()
+
+    def __call__(self, frame: np.ndarray) -> list[Box]:
+        """Lumen boxes of an RGB uint8 frame, in its pixels, in the K-means detector's order."""
+        return self.detect_gray(to_gray(frame))
+
+    def detect_gray(self, gray: np.ndarray) -> list[Box]:
+        """Lumen boxes of a uint8 grayscale image, in the K-means detector's order (decreasing area)."""
+        return self.detect_anchored(gray)[0]
+
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        """The refitted boxes and, one per box, the K-means box it refits (its tracking anchor)."""
+        anchors = self.kmeans.detect_gray(gray)
+        if not anchors:
+            return [], []
+        cand = candidates(gray, **self.options)
+        if not len(cand.boxes):
+            return anchors, anchors
+        sx, sy = cand.scale
+        c = cand.boxes.astype(np.float64) * np.array([sx, sy, sx, sy])
+        k = np.asarray(anchors, np.float64)
+        iw = np.minimum(c[:, None, 2], k[None, :, 2]) - np.maximum(c[:, None, 0], k[None, :, 0])
+        ih = np.minimum(c[:, None, 3], k[None, :, 3]) - np.maximum(c[:, None, 1], k[None, :, 1])
+        inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+        area_c, area_k = (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]), (k[:, 2] - k[:, 0]) * (k[:, 3] - k[:, 1])
+        nests = inter > self.refit * np.minimum(area_c[:, None], area_k[None, :])
+        own = nests & (nests.sum(axis=1, keepdims=True) == 1)
+        scores = np.where(own, self.scorer(cand.features)[:, None], -np.inf)
+        best = scores.argmax(axis=0)
+        boxes = [Box(*map(float, c[best[j]])) if own[best[j], j] else a for j, a in enumerate(anchors)]
+        return boxes, anchors

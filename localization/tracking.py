@@ -12,6 +12,14 @@ largest summed IoU among those (each valid pair gains ``1 + IoU``, an invalid on
 also a plain maximum of summed IoU, can give one lumen's detection to its neighbour's track when two
 lumens lie close together and so end a track that had a valid match.
 
+**Anchors.** A detector may give, with each box, the box to match it on
+(:meth:`~localization.types.Detector.detect_anchored`; by default the box itself, so nothing changes
+for the paper's detector). :class:`~localization.level_sets.RefitDetector` boxes each K-means lumen by a
+learned level set, which flips between the lumen's core and its whole dark region from frame to frame,
+well below IoU 0.3; matched on its K-means box instead, the lumen keeps its track. Each track keeps the
+anchor it was last matched on (:attr:`~localization.types.Track.anchor`), and the merge rule below
+compares anchors too.
+
 **Track confirmation** (``min_hits``, standard in IoU trackers, e.g. SORT's ``min_hits``; not in the
 paper). A new detection starts a *tentative* track, which becomes a track only once it has been
 matched in ``min_hits`` consecutive frames (its first included); a tentative track missed once is
@@ -134,7 +142,7 @@ class IoUTracker:
         self.min_hits = min_hits
         self.split_merges = split_merges
         self._tracks: list[Track] = []
-        self._tentative: list[tuple[Box, int]] = []  # (last box, consecutive hits so far)
+        self._tentative: list[tuple[Box, Box, int]] = []  # (last box, its anchor, consecutive hits so far)
         self._next_id = 0
 
     def reset(self) -> None:
@@ -148,7 +156,7 @@ class IoUTracker:
         """The current confirmed tracks, active and lost, in order of id."""
         return list(self._tracks)
 
-    def update(self, boxes: Sequence[Box]) -> list[Track]:
+    def update(self, boxes: Sequence[Box], anchors: Sequence[Box] | None = None) -> list[Track]:
         """Match this frame's detections to the tracks and return the updated tracks, in order of id.
 
         Confirmed and tentative tracks are matched together. Matched tracks take the new box and become
@@ -156,53 +164,64 @@ class IoUTracker:
         miss; unmatched tentative tracks are dropped; unmatched detections start tentative tracks,
         which become new unlabelled tracks on their ``min_hits``-th consecutive hit. With ``split_merges``,
         a detection that joins two labelled lumens (module docstring) continues neither track.
+
+        ``anchors``, one per box (default: the boxes), are what the overlaps are computed on, here and in
+        the next frame (each track keeps its last one, :attr:`Track.anchor`). A detector whose box of a
+        lumen may jump between its deep core and its whole dark region from one frame to the next gives
+        as anchor a box that does not (:class:`~localization.level_sets.RefitDetector`: the K-means box
+        it refitted).
         """
         boxes = [Box(*b) for b in boxes]
+        anchors = boxes if anchors is None else [Box(*b) for b in anchors]
+        if len(anchors) != len(boxes):
+            raise ValueError(f"{len(anchors)} anchors for {len(boxes)} boxes; give one anchor per box")
         n_confirmed = len(self._tracks)
-        previous = [t.box for t in self._tracks] + [b for b, _ in self._tentative]
-        overlap = iou_matrix(previous, boxes)
+        previous = [t.anchor for t in self._tracks] + [a for _, a, _ in self._tentative]
+        overlap = iou_matrix(previous, anchors)
         gain = np.where(overlap > self.iou_threshold, 1.0 + overlap, 0.0)
         matched: dict[int, int] = {}
         if gain.size:
             rows, cols = linear_sum_assignment(gain, maximize=True)
             matched = {int(r): int(c) for r, c in zip(rows, cols) if gain[r, c] > 0.0}
         if self.split_merges:
-            for i in [i for i in matched if i < n_confirmed and self._swallows(i, boxes[matched[i]], matched)]:
+            for i in [i for i in matched if i < n_confirmed and self._swallows(i, anchors[matched[i]], matched)]:
                 del matched[i]
         updated: list[Track] = []
         for i, track in enumerate(self._tracks):
             if i in matched:
-                updated.append(dataclasses.replace(track, box=boxes[matched[i]], active=True, n_lost=0))
+                j = matched[i]
+                updated.append(dataclasses.replace(track, box=boxes[j], anchor=anchors[j], active=True, n_lost=0))
             elif track.n_lost + 1 < self.max_lost:
                 updated.append(dataclasses.replace(track, active=False, n_lost=track.n_lost + 1))
-        tentative: list[tuple[Box, int]] = []
-        for k, (_, hits) in enumerate(self._tentative):
+        tentative: list[tuple[Box, Box, int]] = []
+        for k, (_, _, hits) in enumerate(self._tentative):
             if n_confirmed + k in matched:
-                tentative.append((boxes[matched[n_confirmed + k]], hits + 1))
+                j = matched[n_confirmed + k]
+                tentative.append((boxes[j], anchors[j], hits + 1))
         taken = set(matched.values())
-        tentative += [(box, 1) for j, box in enumerate(boxes) if j not in taken]
+        tentative += [(boxes[j], anchors[j], 1) for j in range(len(boxes)) if j not in taken]
         self._tentative = []
-        for box, hits in tentative:
+        for box, anchor, hits in tentative:
             if hits >= self.min_hits:
-                updated.append(Track(id=self._next_id, box=box))
+                updated.append(Track(id=self._next_id, box=box, anchor=anchor))
                 self._next_id += 1
             else:
-                self._tentative.append((box, hits))
+                self._tentative.append((box, anchor, hits))
         self._tracks = updated
         return self.tracks
 
-    def _swallows(self, i: int, box: Box, matched: Mapping[int, int]) -> bool:
-        """Whether ``box``, matched to labelled track ``i``, is two labelled lumens seen as one: it holds the
-        centre of another labelled track that, like ``i``, was active in the last frame with a box apart from
-        ``i``'s, and that has no detection of its own in this one."""
+    def _swallows(self, i: int, anchor: Box, matched: Mapping[int, int]) -> bool:
+        """Whether ``anchor``, matched to labelled track ``i``, is two labelled lumens seen as one: it holds
+        the centre of another labelled track's anchor that, like ``i``, was active in the last frame apart
+        from ``i``'s, and that has no detection of its own in this one."""
         mine = self._tracks[i]
         if not mine.active or mine.label is None:
             return False
         for k, other in enumerate(self._tracks):
-            if k == i or not other.active or other.label is None or k in matched or mine.box.overlap(other.box) > 0.0:
+            if k == i or not other.active or other.label is None or k in matched or mine.anchor.overlap(other.anchor) > 0.0:
                 continue
-            cx, cy = other.box.center
-            if box.x0 <= cx <= box.x1 and box.y0 <= cy <= box.y1:
+            cx, cy = other.anchor.center
+            if anchor.x0 <= cx <= anchor.x1 and anchor.y0 <= cy <= anchor.y1:
                 return True
         return False
 

@@ -119,7 +119,7 @@ class Replay:
     identical estimates (the replayed values are the live ones).
     """
 
-    boxes: dict[str, list[list[Box]]] = field(default_factory=dict)
+    boxes: dict[str, list[tuple[list[Box], list[Box]]]] = field(default_factory=dict)  # (boxes, anchors) per frame
     flows: dict[str, list[np.ndarray]] = field(default_factory=dict)
     _name: str = ""
     _i: int = 0
@@ -142,7 +142,7 @@ class Replay:
             for frame in seq.frames:
                 gray = to_gray(frame)
                 small = cv2.resize(gray, (small_size, small_size), interpolation=cv2.INTER_AREA)
-                replay.boxes[seq.name].append(detector.detect_gray(gray))
+                replay.boxes[seq.name].append(detector.detect_anchored(gray))
                 if prev is not None:
                     replay.flows[seq.name].append(dis(prev, small))
                 prev = small
@@ -155,7 +155,7 @@ class Replay:
         replay = self
 
         class _Detector:
-            def detect_gray(self, gray: np.ndarray) -> list[Box]:
+            def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
                 boxes = replay.boxes[replay._name][replay._i]
                 replay._i += 1
                 return boxes

@@ -47,8 +47,11 @@ class Track:
 
     ``active`` is true when the lumen was detected in the current frame; ``n_lost`` counts the
     consecutive frames it has been missed (0 when active). ``label`` is the tree branch the lumen is
-    associated with, or None while unlabelled. Frozen: the tracker hands out snapshots, so an
-    :class:`Estimate` never changes after it is returned.
+    associated with, or None while unlabelled. ``anchor`` is the box the tracker matched it on (the
+    detector's, see :meth:`Detector.detect_anchored`; ``box`` when not given): the rules that ask
+    whether a box is the same lumen as before (tracking, the label hand-over of module B) compare
+    anchors, the rules that ask where a lumen lies use ``box``. Frozen: the tracker hands out
+    snapshots, so an :class:`Estimate` never changes after it is returned.
     """
 
     id: int
@@ -56,6 +59,11 @@ class Track:
     label: str | None = None
     active: bool = True
     n_lost: int = 0
+    anchor: Box = None  # type: ignore[assignment]  # set to ``box`` when not given
+
+    def __post_init__(self) -> None:
+        if self.anchor is None:
+            object.__setattr__(self, "anchor", self.box)
 
 
 class Direction(str, Enum):
@@ -87,3 +95,7 @@ class Detector(Protocol):
     def __call__(self, frame: np.ndarray) -> list[Box]: ...
 
     def detect_gray(self, gray: np.ndarray) -> list[Box]: ...
+
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        """The boxes of :meth:`detect_gray` and, one per box, the box the tracker matches it on."""
+        ...

@@ -241,5 +241,5 @@ def test_topological_observation_localizes_with_the_chosen_detector() -> None:
 
 
 def test_unknown_detector_lists_the_valid_ones() -> None:
-    with pytest.raises(ValueError, match="unknown detector 'otsu'; valid: kmeans, levelset"):
+    with pytest.raises(ValueError, match="unknown detector 'otsu'; valid: kmeans, levelset, refit"):
         BronchoscopyEnv("LB4+5", detector="otsu")

@@ -251,3 +251,14 @@ def test_a_lone_lumen_shrinking_out_of_its_lost_track_takes_over_its_label(tree)
     assert associate([grown, other, core], "TRA", tree, (256, 256)) == {0: "RMB", 1: "LMB", 2: None}
     left = Track(id=3, box=box_at(40))
     assert associate([grown, core, left], "TRA", tree, (256, 256))[0] == "RMB"
+
+
+def test_the_label_hand_over_compares_tracking_anchors_not_boxes(tree):
+    # A refitted lumen box can be larger than the lost track's last one although its anchor (the
+    # K-means box the tracker follows) lies inside that track's anchor: the same lumen, so the label moves.
+    grown = Track(id=0, box=Box(90, 100, 150, 160), label="RMB", active=False, n_lost=2, anchor=Box(79, 64, 185, 187))
+    core = Track(id=2, box=Box(84, 95, 156, 170), anchor=Box(84, 109, 144, 170))
+    assert associate([grown, core], "TRA", tree, (256, 256)) == {0: None, 2: "RMB"}
+    # The same boxes with anchors equal to them: the new box is not inside the old, no hand-over.
+    assert associate([Track(id=0, box=grown.box, label="RMB", active=False, n_lost=2), Track(id=2, box=core.box)],
+                     "TRA", tree, (256, 256)) == {0: "RMB", 2: None}

@@ -29,7 +29,7 @@ def write_png(path: Path, rgb: np.ndarray) -> str:
     return str(path)
 
 
-@pytest.mark.parametrize("detector", ["kmeans", "levelset"])
+@pytest.mark.parametrize("detector", ["kmeans", "levelset", "refit"])
 def test_prints_boxes_of_each_image_in_its_own_pixels(tmp_path, detector):
     small, small_truth = synthetic_frame(256, 256)
     large, large_truth = synthetic_frame(800, 600, mask="octagon", seed=2)

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from localization.evaluate import count_matches
-from localization.level_sets import DEFAULT_WEIGHTS, FEATURES, LevelSetDetector, LumenScorer, candidates, select
+from localization.detection import LumenDetector
+from localization.level_sets import (DEFAULT_WEIGHTS, FEATURES, LevelSetDetector, LumenScorer, RefitDetector, candidates,
+                                     select)
 from localization.detection import to_gray
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame
@@ -87,6 +90,45 @@ def test_shipped_scorer_sees_no_lumen_in_featureless_frames(frame):
 def test_shipped_scorer_refuses_garbage_with_a_clear_error():
     with pytest.raises(ValueError, match="uint8"):
         LevelSetDetector()(np.zeros((8, 8, 3), np.float32))
+
+
+@pytest.mark.parametrize("mask", [None, "round"])
+def test_refit_keeps_the_kmeans_lumens_and_boxes_each_inside_its_anchor(mask):
+    refit, kmeans = RefitDetector(), LumenDetector()
+    for seed in range(3):
+        frame, truth = synthetic_frame(lumens=CARINA, seed=seed, mask=mask)
+        gray = to_gray(frame)
+        boxes, anchors = refit.detect_anchored(gray)
+        assert anchors == kmeans.detect_gray(gray) and len(boxes) == len(anchors) == 2
+        assert refit(frame) == boxes
+        for b, a in zip(boxes, anchors):
+            assert b.overlap(a) > refit.refit * min(a.area, b.area)
+        assert count_matches(boxes, truth, 0.3) == 2, (seed, boxes, truth)
+
+
+def test_refit_gives_a_level_set_box_to_one_lumen_only():
+    # Two lumens joined by a dim bridge: the K-means detector keeps them apart, and a scorer that
+    # prefers the largest candidates (weights on log area only) selects the level set holding both.
+    # Boxing each lumen with it would put two lumens in one place; each keeps its K-means box instead.
+    frame, _ = synthetic_frame(lumens=((0.38, 0.5, 0.07, 0.1), (0.62, 0.5, 0.07, 0.1)))
+    gray = to_gray(frame)
+    cv2.rectangle(gray, (105, 118), (150, 138), 60, -1)
+    n = len(FEATURES)
+    weight = np.zeros((n, 1), np.float32)
+    weight[FEATURES.index("log_area_fraction")] = 5.0
+    largest = LumenScorer(np.zeros(n, np.float32), np.ones(n, np.float32), ((weight, np.zeros(1, np.float32)),), 0.0,
+                          {"n_levels": 16, "work_size": 128})
+    refit = RefitDetector(largest)
+    boxes, anchors = refit.detect_anchored(gray)
+    cand = candidates(gray, **refit.options)
+    union = Box(*(cand.boxes[int(np.argmax(largest(cand.features)))] * np.tile(cand.scale, 2)))
+    assert len(anchors) == 2 and all(union.overlap(a) > refit.refit * a.area for a in anchors)
+    assert len(set(boxes)) == 2 and union not in boxes
+    for box, mine, other in zip(boxes, anchors, anchors[::-1]):
+        assert box.overlap(mine) > refit.refit * min(box.area, mine.area)
+        assert box.overlap(other) <= refit.refit * min(box.area, other.area)
+    with pytest.raises(ValueError, match="refit"):
+        RefitDetector(refit=0.0)
 
 
 def test_training_writes_a_scorer_that_finds_the_lumens_it_was_trained_on(tmp_path, capsys):

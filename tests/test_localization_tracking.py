@@ -208,3 +208,20 @@ def test_a_labelled_lumen_joined_by_an_unlabelled_blob_keeps_its_track():
     tracker.set_labels({left.id: "TriLUL"})
     tracks = {t.id: t for t in tracker.update([Box(LEFT.x0, LEFT.y0, RIGHT.x1, LEFT.y1)])}
     assert tracks[left.id].active and tracks[left.id].label == "TriLUL"
+
+
+def test_a_lumen_whose_box_jumps_between_its_core_and_its_dark_region_keeps_its_track_on_a_steady_anchor():
+    # A refitted box (localization.level_sets.RefitDetector) that flips between a lumen's whole dark
+    # region and its core, IoU 0.16 between the two: matched on the boxes, the one lumen becomes two
+    # tracks, each lost every other frame; matched on the detector's steady anchor, it is one track.
+    whole, core, anchor = Box(40, 40, 140, 140), Box(70, 70, 110, 110), Box(60, 60, 120, 120)
+    on_anchors, on_boxes = IoUTracker(min_hits=1), IoUTracker(min_hits=1)
+    for k in range(8):
+        box = whole if k % 2 else core
+        (kept,) = on_anchors.update([box], [anchor])
+        assert kept.box == box and kept.anchor == anchor and kept.id == 0
+        on_boxes.update([box])
+    assert len(on_anchors.tracks) == 1
+    assert len(on_boxes.tracks) == 2 and sum(t.active for t in on_boxes.tracks) == 1
+    with pytest.raises(ValueError, match="one anchor per box"):
+        on_anchors.update([whole, core], [anchor])

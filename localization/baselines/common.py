@@ -101,7 +101,7 @@ class TrackedLocalizer:
                 " within a stream; call reset() first"
             )
         self._shape = gray.shape
-        tracks = self.tracker.update(self.detector.detect_gray(gray))
+        tracks = self.tracker.update(*self.detector.detect_anchored(gray))
         tracks = self.tracker.set_labels(associate(tracks, self.rule.node, self.tree))
         direction = self.motion(gray) if self.motion is not None else Direction.STILL
         node = self.rule.step(tracks, direction)
