@@ -61,9 +61,9 @@ whole of that failure.
 **The paper's lumens with level-set boxes** (:class:`RefitDetector`, ``--detector refit``, session 23):
 each K-means lumen is boxed by the best-scoring candidate that nests with it and with no other K-means
 lumen (intersection above 0.6 of the smaller box; the K-means box stays where none does), so that the
-lumens, their number and their places stay the paper's detector's, which modules B-D were tuned on.
-The rule was picked on the training and switch sequences among some twenty variants (scratch; every
-second frame: 88.1 / 92.7 % there, K-means 81.8 / 86.1 %; only the kept candidates, as
+lumens, their number and their places stay the paper's detector's, which modules B-D were tuned on. The
+rule was picked on the training and switch sequences among some twenty variants (scratch; every second
+frame: 88.1 / 92.7 % there, K-means 81.8 / 86.1 %; only the kept candidates, as
 :class:`LevelSetDetector` keeps them, 87.5 / 92.2 %). On the 7 test sequences (``python -m
 localization.evaluate --data data/sim/test --detector refit``, all 5010 frames): precision / recall
 **91.1 / 89.7 %** (K-means 86.8 / 85.5), so the recall target of 90 % is still missed.
@@ -73,36 +73,40 @@ best level flips between its whole dark region and its core from one frame to th
 below the tracker's IoU of 0.3, and track and label are lost. Hence each refitted box comes with its
 K-means box as tracking *anchor* (:meth:`RefitDetector.detect_anchored`): the tracker matches anchors
 (:class:`~localization.tracking.IoUTracker`), and so does module B's label hand-over, the other rule
-that asks whether a box is the same lumen as before; everything that asks where a lumen lies (the
-layout of the labels, the filter's centred lumen, the policies) reads the refitted box. A candidate
-nesting with two K-means lumens (the dark region around two bronchi) boxes neither: given to both, the
-two tracks had one box and module B labelled them as one (test04 61 %). With both rules, replayed: BT /
-BT+D **94.30 / 94.57 %** on the test sequences (K-means 94.76 / 95.03; test01 98.9 -> 95.5 %, where at
-LMB's branching point TriLUL's two orifices take other labels; test03 +0.1; the rest identical), 87.6 %
-on the training and switch sequences (87.7). In closed loop the refitted boxes lose: ``python -m
+that asks whether a box is the same lumen as before; everything that asks where a lumen lies (the layout
+of the labels, the filter's centred lumen, the policies) reads the refitted box. A candidate nesting
+with two K-means lumens (the dark region around two bronchi) boxes neither: given to both, the two
+tracks had one box and module B labelled them as one (test04 61 %). With both rules, replayed: BT / BT+D
+**94.30 / 94.57 %** on the test sequences (K-means 94.76 / 95.03; test01 98.9 -> 95.5 %, where at LMB's
+branching point TriLUL's two orifices take other labels; test03 +0.1; the rest identical), 87.6 % on the
+training and switch sequences (87.7). In closed loop the refitted boxes lose: ``python -m
 agents.evaluate --policy scripted --anatomies 51-60 --detector refit`` reaches 131 of 140 targets (SPL
-0.86, localization 86.6 %) against K-means' 135 (0.88, 89.2 %): anatomy 53's TriRUL and RB4+5 won,
-57's LB1+2 and LB4+5 and four of 59's right-lung targets lost. And it costs: BT+D 3.8 ms a frame
-against 2.2 with K-means (``python -m benchmarks.localization --data data/sim/test --detector refit``
-and without, back to back; detection 2.8 against 1.2 ms), over the 3 ms target. Why (anatomy 59 to
-RLL7, reached in 716 steps instead of 375, localization 58 % instead of 89 %; traced with ``python -m
-envs.run --trace``): the scripted policy steers on the boxes, so the episode takes another course from
-the first frames; the entry into RMB is read 19 frames after the scope is there (K-means: 6 before),
-and then three times the entry into BI is read as one into TriRUL, each time corrected 40-60 frames
-later while the scope goes back and forth between RMB and BI. Module B's layouts, the filter's
-constants and the policies were chosen on K-means boxes. So BronchoTop keeps the K-means
-boxes until those are re-tuned on these.
+0.86, localization 86.6 %) against K-means' 135 (0.88, 89.2 %): anatomy 53's TriRUL and RB4+5 won, 57's
+LB1+2 and LB4+5 and four of 59's right-lung targets lost. And it costs: BT+D 3.8 ms a frame against 2.2
+with K-means (``python -m benchmarks.localization --data data/sim/test --detector refit`` and without,
+back to back; detection 2.8 against 1.2 ms), over the 3 ms target. Why (anatomy 59 to RLL7, reached in
+716 steps instead of 375, localization 58 % instead of 89 %; traced with ``python -m envs.run
+--trace``): the scripted policy steers on the boxes, so the episode takes another course from the first
+frames; the entry into RMB is read 19 frames after the scope is there (K-means: 6 before), and then
+three times the entry into BI is read as one into TriRUL, each time corrected 40-60 frames later while
+the scope goes back and forth between RMB and BI. Module B's layouts, the filter's constants and the
+policies were chosen on K-means boxes. So BronchoTop keeps the K-means boxes until those are re-tuned on
+these.
 
-Tried on the way (scratch, every second test frame, against 90.8 / 89.5 % for the kept-candidates
-rule): a second perceptron choosing among a lumen's nested candidates, trained on the training, switch
-and closed-loop sequences to tell which match a ground-truth box, 90.8 / 89.5 %, trained to predict
-their IoU 89.8 / 88.5 %; the kept candidates nested in no K-means box added as lumens, 90.3 / 89.9 %
-at best; the scorer retrained with the 42 closed-loop sequences too (``python -m
-localization.train_detector --data data/sim/train data/sim/switch data/sim/closedloop``), 90.6 / 89.3
-%. Choosing each lumen's nested box by the truth (an oracle) would reach 94.6 / 93.3 %: the headroom
-is in the choice, but nothing tried tells it. Anchors also carry this module's own detector through
-its box jumps: its boxes anchored each to the K-means box it alone nests with gave BT+D 93.1 % on the
-test sequences (test02 64 -> 92 %), but 63 % on train02, for the reason below.
+Tried on the way (scratch, every second test frame, against 90.8 / 89.5 % for the kept-candidates rule):
+a second perceptron choosing among a lumen's nested candidates, trained on the training, switch and
+closed-loop sequences to tell which match a ground-truth box, 90.8 / 89.5 %, trained to predict their
+IoU 89.8 / 88.5 %; the kept candidates nested in no K-means box added as lumens, 90.3 / 89.9 % at best;
+the scorer retrained with the 42 closed-loop sequences too (``python -m localization.train_detector
+--data data/sim/train data/sim/switch data/sim/closedloop``), 90.6 / 89.3 %; with the rule kept (91.0 /
+89.7 % here), the K-means lumens merged less before refitting (``merge_fraction`` 0.1 and 0 instead of
+0.25: more and smaller lumens), 89.1 / 90.3 and 85.7 / 90.7 % (training and switch: 85.7 / 93.1 and 82.3
+/ 93.2 % against 88.1 / 92.7 % at 0.25, so the training sequences keep 0.25; either would also change
+the lumens that modules B-D see). Choosing each lumen's nested box by the truth (an oracle) would reach
+94.6 / 93.3 %: the headroom is in the choice, but nothing tried tells it. Anchors also carry this
+module's own detector through its box jumps: its boxes anchored each to the K-means box it alone nests
+with gave BT+D 93.1 % on the test sequences (test02 64 -> 92 %), but 63 % on train02, for the reason
+below.
 
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
@@ -265,6 +269,11 @@ class LumenScorer:
         tmp.replace(path)
 
     @classmethod
+    def of(cls, scorer: LumenScorer | str | Path | None) -> LumenScorer:
+        """``scorer`` itself, or the weights file it names (the shipped weights for None)."""
+        return scorer if isinstance(scorer, LumenScorer) else cls.load(scorer or DEFAULT_WEIGHTS)
+
+    @classmethod
     def load(cls, path: str | Path = DEFAULT_WEIGHTS) -> LumenScorer:
         """Read weights written by :meth:`save`; a one-line error for a missing or foreign file."""
         p = Path(path)
@@ -297,7 +306,7 @@ class LevelSetDetector:
 
     def __init__(self, scorer: LumenScorer | str | Path | None = None, *, threshold: float | None = None,
                  nest: float = 0.5) -> None:
-        self.scorer = scorer if isinstance(scorer, LumenScorer) else LumenScorer.load(scorer or DEFAULT_WEIGHTS)
+        self.scorer = LumenScorer.of(scorer)
         self.threshold = self.scorer.threshold if threshold is None else threshold
         if not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must be in [0, 1], got {self.threshold}")
@@ -343,7 +352,7 @@ class RefitDetector:
                  kmeans: LumenDetector | None = None) -> None:
         if not 0.0 < refit <= 1.0:
             raise ValueError(f"refit must be in (0, 1], got {refit}")
-        self.scorer = scorer if isinstance(scorer, LumenScorer) else LumenScorer.load(scorer or DEFAULT_WEIGHTS)
+        self.scorer = LumenScorer.of(scorer)
         self.options = dict(self.scorer.options)
         self.refit = refit
         self.kmeans = kmeans if kmeans is not None else LumenDetector()
