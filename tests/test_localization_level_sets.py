@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 
 from localization.evaluate import count_matches
-from localization.detection import LumenDetector
 from localization.level_sets import (DEFAULT_WEIGHTS, FEATURES, LevelSetDetector, LumenScorer, RefitDetector, candidates,
                                      select)
-from localization.detection import to_gray
+from localization.detection import LumenDetector, to_gray
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame
 from localization.tracking import iou_matrix
