@@ -84,15 +84,16 @@ agents.evaluate --policy scripted --anatomies 51-60 --detector refit`` reaches 1
 0.86, localization 86.6 %) against K-means' 135 (0.88, 89.2 %): anatomy 53's TriRUL and RB4+5 won, 57's
 LB1+2 and LB4+5 and four of 59's right-lung targets lost; on the evaluation anatomies 101-110
 (``--anatomies 101-110``) 137 against 139 (SPL 0.91 against 0.92, localization 88.7 against 90.7 %; 105
-LB4+5 won, 106 RB9+10 and 110 TriRUL, RB4+5 lost). And it costs: BT+D 3.8 ms a frame against 2.2 with
-K-means (``python -m benchmarks.localization --data data/sim/test --detector refit`` and without, back
-to back; detection 2.8 against 1.2 ms), over the 3 ms target. Why (anatomy 59 to RLL7, reached in 716
-steps instead of 375, localization 58 % instead of 89 %; traced with ``python -m envs.run --trace``):
-the scripted policy steers on the boxes, so the episode takes another course from the first frames; the
-entry into RMB is read 19 frames after the scope is there (K-means: 6 before), and then three times the
-entry into BI is read as one into TriRUL, each time corrected 40-60 frames later while the scope goes
-back and forth between RMB and BI. Module B's layouts, the filter's constants and the policies were
-chosen on K-means boxes. So BronchoTop keeps the K-means boxes until those are re-tuned on these.
+LB4+5 won, 106 RB9+10 and 110 TriRUL, RB4+5 lost), and the PPO policy there 132 against 135 (SPL 0.83
+for both). And it costs: BT+D 3.8 ms a frame against 2.2 with K-means (``python -m
+benchmarks.localization --data data/sim/test --detector refit`` and without, back to back; detection 2.8
+against 1.2 ms), over the 3 ms target. Why (anatomy 59 to RLL7, reached in 716 steps instead of 375,
+localization 58 % instead of 89 %; traced with ``python -m envs.run --trace``): the scripted policy
+steers on the boxes, so the episode takes another course from the first frames; the entry into RMB is
+read 19 frames after the scope is there (K-means: 6 before), and then three times the entry into BI is
+read as one into TriRUL, each time corrected 40-60 frames later while the scope goes back and forth
+between RMB and BI. Module B's layouts, the filter's constants and the policies were chosen on K-means
+boxes. So BronchoTop keeps the K-means boxes until those are re-tuned on these.
 
 Tried on the way (scratch, every second test frame, against 90.8 / 89.5 % for the kept-candidates rule):
 a second perceptron choosing among a lumen's nested candidates, trained on the training, switch and
