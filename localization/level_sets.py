@@ -221,16 +221,22 @@ def candidates(gray: np.ndarray, *, n_levels: int = 16, min_area_fraction: float
     return Candidates(features.astype(np.float32), boxes.astype(np.float32), scale)
 
 
+def nests(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
+    """Whether each box of ``a`` (rows, x0 y0 x1 y1) and each of ``b`` (columns) share more than
+    ``fraction`` of the smaller of the two: one lies mostly inside the other."""
+    iw = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    ih = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    area_a, area_b = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]), (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return np.clip(iw, 0, None) * np.clip(ih, 0, None) > fraction * np.minimum(area_a[:, None], area_b[None, :])
+
+
 def select(boxes: np.ndarray, scores: np.ndarray, threshold: float, nest: float = 0.5) -> list[int]:
     """Indices of the candidates kept: best score first, while at least ``threshold``, each unless its
     intersection with a kept box exceeds ``nest`` of the smaller of the two boxes."""
     order = np.flatnonzero(scores >= threshold)
     order = order[np.argsort(-scores[order], kind="stable")]
     b = boxes[order]
-    iw = np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0])
-    ih = np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1])
-    areas = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    clash = (np.clip(iw, 0, None) * np.clip(ih, 0, None) > nest * np.minimum(areas[:, None], areas[None, :])).tolist()
+    clash = nests(b, b, nest).tolist()
     kept: list[int] = []
     for i in range(len(order)):
         if not any(clash[i][j] for j in kept):
@@ -377,13 +383,8 @@ class RefitDetector:
             return anchors, anchors
         sx, sy = cand.scale
         c = cand.boxes.astype(np.float64) * np.array([sx, sy, sx, sy])
-        k = np.asarray(anchors, np.float64)
-        iw = np.minimum(c[:, None, 2], k[None, :, 2]) - np.maximum(c[:, None, 0], k[None, :, 0])
-        ih = np.minimum(c[:, None, 3], k[None, :, 3]) - np.maximum(c[:, None, 1], k[None, :, 1])
-        inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
-        area_c, area_k = (c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1]), (k[:, 2] - k[:, 0]) * (k[:, 3] - k[:, 1])
-        nests = inter > self.refit * np.minimum(area_c[:, None], area_k[None, :])
-        own = nests & (nests.sum(axis=1, keepdims=True) == 1)
+        nested = nests(c, np.asarray(anchors, np.float64), self.refit)
+        own = nested & (nested.sum(axis=1, keepdims=True) == 1)
         scores = np.where(own, self.scorer(cand.features)[:, None], -np.inf)
         best = scores.argmax(axis=0)
         boxes = [Box(*map(float, c[best[j]])) if own[best[j], j] else a for j, a in enumerate(anchors)]
