@@ -12,6 +12,13 @@ lumen, as they do on a real image; near the carina its lit ridge splits them. Ea
 covers most of its pixels, or to the camera's own branch when it is just the far part of that branch.
 With a ``warp`` (:meth:`envs.appearance.Appearance.warp`), both renders first go through the frames' lens
 distortion and image mask, so boxes stay on the lumens of distorted, masked frames.
+
+Depth is the render's, along the camera axis. The light falls off with the distance along each ray,
+which at the frame's edge (85 degrees vertical field of view) is up to 1.6 times the axial depth; the
+ground truth on that distance instead (measured, not adopted: the 7 benchmark test sequences re-recorded
+with it, scratch) has 7929 boxes instead of 7440, 893 of them unlike any of the axial ground truth (IoU
+0.3 or less; 104 of these touch the frame's edge), and the paper's detector matches fewer of them
+(precision / recall 86.0 / 79.5 % instead of 86.8 / 85.5 %).
 """
 
 from __future__ import annotations

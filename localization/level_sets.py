@@ -110,6 +110,27 @@ module's own detector through its box jumps: its boxes anchored each to the K-me
 with gave BT+D 93.1 % on the test sequences (test02 64 -> 92 %), but 63 % on train02, for the reason
 below.
 
+Tried next, all scratch (session 24; every second frame of the training and switch sequences, where
+this rule has 88.1 / 92.7 %, unless said). The chooser again, with features relating each candidate to
+its K-means lumen (its score against the best one's, area and IoU against the K-means box, centre
+offset, how many candidates nest there, where its level lies among theirs): under cross-validation on
+the 42 closed-loop recordings by anatomy (three folds, trained on the rest and on the training and
+switch sequences; every fourth frame) 81.7 / 82.2 % and 80.9 / 81.4 % for two training seeds against
+this rule's 80.9 / 81.4 % (K-means 79.4 / 79.9 %); trained on all training data, 91.0-91.7 / 89.7-90.4
+% on the test sequences over three seeds against 91.0 / 89.7 %: within the seeds' spread, not kept;
+regressing the box from the candidates' boxes in the K-means box's frame (ridge), on the same
+cross-validation, 81.2 / 81.7 %.
+Preferring the candidate that overlaps the previous frame's box (score + 0.1-1 x IoU): 87.9 / 92.6 % to
+85.5 / 90.1 %. Splitting a K-means lumen into its kept candidates when two or more nest only with it:
+86.0-87.6 / 93.0-93.4 %. Looser K-means filters under the refit (``min_fill`` 0.2-0.3, the smallest
+area 0.2-0.3 %, ``max_aspect`` 5; lumens the default filters drop kept only with a candidate scoring 0.5
+or more): at best 88.3 / 93.3 % here and 91.2 / 89.8 % on test. Giving the policies the tracking anchors
+instead of the refitted boxes (the observation's lumen slots): 135 instead of 131 of 140 targets on
+anatomies 51-60, but 133 instead of 136 on 101-110 (139 of the 140 episodes run): within the closed
+loop's spread between seeds (135-139 for K-means at seeds 0-2 on 101-110), not kept. And this module's
+detector anchored on K-means boxes as above, the policies given the anchors: 36 of the first 41 episodes
+of 51-60 against K-means' 38 (anatomy 51 lost five right-lung targets).
+
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
 ground truth (:mod:`envs.groundtruth`: surface deeper than 2.5 times the median depth, at least 0.2 % of
