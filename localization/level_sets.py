@@ -128,8 +128,8 @@ or more): at best 88.3 / 93.3 % here and 91.2 / 89.8 % on test. Giving the polic
 instead of the refitted boxes (the observation's lumen slots): 135 instead of 131 of 140 targets on
 anatomies 51-60, but 133 instead of 136 on 101-110 (139 of the 140 episodes run): within the closed
 loop's spread between seeds (135-139 for K-means at seeds 0-2 on 101-110), not kept. And this module's
-detector anchored on K-means boxes as above, the policies given the anchors: 36 of the first 41 episodes
-of 51-60 against K-means' 38 (anatomy 51 lost five right-lung targets).
+detector anchored on K-means boxes as above, the policies given the anchors: 124 of 140 targets on
+anatomies 51-60 (SPL 0.82, localization 84.3 %) against K-means' 135 (0.88, 89.2 %).
 
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
