@@ -150,6 +150,15 @@ Tried and not kept (replayed on the recorded sequences, then in closed loop on t
   lower lobe's lumen took RB6's label, whose nominal place is below-right of RLL7's). (3) Each label's
   offset from the centre of the view in proportion to the angle its branch leaves at (RLL7 at 15
   degrees near the centre, RB6 at 70 far out), with (1), and with or without (2): 32 and 34 of 48.
+* **A steep orifice labelled only at the rim** (session 24). An orifice leaving its parent at 55 degrees
+  or more (TriRUL at RMB, 60; the view reaches 52 off the axis at its corners) given anew only to a lumen
+  at least SIDE_OPENING_MIN_OFFSET from the centre. The case: from RMB, BI's two orifices ahead took BI
+  and TriRUL and the estimate stayed at RMB (train02 with the level-set detector, 63 % BT+D). Replayed
+  with K-means: only switch02 changed, 76.7 -> 86.2 % (BT+D); with the level-set detector train02 63 -> 88
+  %. In closed loop (scripted, 51-60) anatomy 52 lost its four targets past BI in the first half of the
+  episodes: just inside RMB, TriRUL's orifice showed 0.49 of the half-frame out, was refused, and the
+  central lumen took RLL7, two levels ahead. The orifice's offset grows as the tip advances, so no
+  threshold tells it from BI's orifices (0.34-0.35 out in train02).
 """
 
 from __future__ import annotations
