@@ -98,7 +98,12 @@ def _key(tree: AirwayTree, seed: int) -> str:
 
 
 def save_anatomy(anatomy: Anatomy, folder: Path) -> None:
-    """Write an anatomy into ``folder`` atomically (temporary sibling folder, then rename)."""
+    """Write an anatomy into ``folder`` atomically (temporary sibling folder, then rename).
+
+    Processes building the same cache entry at once (parallel test workers or evaluation workers) all
+    succeed: the first rename wins and the others drop their copy, which is the same anatomy, since the
+    entry's name is a hash of the code, the tree and the seed.
+    """
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
     try:
@@ -118,9 +123,14 @@ def save_anatomy(anatomy: Anatomy, folder: Path) -> None:
         np.savez(tmp / "geometry.npz", **arrays)
         (tmp / "centerline.json").write_text(json.dumps(anatomy.centerline.to_json()))
         (tmp / "meta.json").write_text(json.dumps({"name": anatomy.name, "ringed": sorted(anatomy.ringed), "version": GEOMETRY_VERSION}))
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
+        if folder.exists() and not (folder / "meta.json").exists():
+            shutil.rmtree(folder)  # left by something other than this function
+        try:
+            os.replace(tmp, folder)
+        except OSError:
+            if not (folder / "meta.json").exists():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # another process wrote this entry first
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
