@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from envs.anatomy.model import cache_root, procedural_anatomy
+from envs.anatomy.model import cache_root, procedural_anatomy, save_anatomy
 from envs.anatomy.skeleton import MM, build_skeleton
 from localization.tree import AirwayTree
 from tests.conftest import RANDOM_ANATOMIES
@@ -111,20 +111,33 @@ def test_wall_tiles_leave_the_lumen_free_and_line_the_wall(anatomy) -> None:
     assert gap.max() < 1.0 * MM  # any hole left is far narrower than the 4 mm scope
 
 
-def test_second_start_reads_the_cache() -> None:
+def test_second_start_reads_the_cache(tmp_path, monkeypatch) -> None:
     import time
 
-    t0 = time.perf_counter()
+    monkeypatch.setenv("BRONCHOSIM_CACHE", str(tmp_path))  # private: other test workers fill the shared one
     a = procedural_anatomy(0)
-    first = time.perf_counter() - t0
     entries = [p for p in cache_root().glob("seed0-*") if (p / "meta.json").exists()]
-    assert entries and not list(cache_root().glob(".seed0-*"))  # complete entry, no temporary left
+    assert len(entries) == 1 and not list(cache_root().glob(".seed0-*"))  # complete entry, no temporary left
+    t0 = time.perf_counter()
     b = procedural_anatomy(0)
+    assert time.perf_counter() - t0 < 5.0
     assert np.array_equal(a.surface.faces, b.surface.faces)
     assert np.array_equal(a.field.values, b.field.values)
     fresh = procedural_anatomy(0, use_cache=False)
     assert np.array_equal(fresh.surface.faces, a.surface.faces)
-    assert first < 5.0
+
+
+def test_a_second_writer_of_the_same_entry_keeps_the_first(tmp_path, monkeypatch) -> None:
+    """As when two processes build one anatomy at once: the later one drops its copy, readers never see
+    the entry disappear, and no temporary folder is left."""
+    monkeypatch.setenv("BRONCHOSIM_CACHE", str(tmp_path))
+    a = procedural_anatomy(1)
+    (entry,) = cache_root().glob("seed1-*")
+    before = (entry / "geometry.npz").stat().st_ino
+    save_anatomy(a, entry)
+    assert (entry / "geometry.npz").stat().st_ino == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [entry.name]
+    assert np.array_equal(procedural_anatomy(1).surface.faces, a.surface.faces)
 
 
 def test_bad_seed_is_a_clear_error() -> None:
