@@ -131,6 +131,22 @@ loop's spread between seeds (135-139 for K-means at seeds 0-2 on 101-110), not k
 detector anchored on K-means boxes as above, the policies given the anchors: 124 of 140 targets on
 anatomies 51-60 (SPL 0.82, localization 84.3 %) against K-means' 135 (0.88, 89.2 %).
 
+Where the recall goes (session 25; every second test frame, by the ground-truth box's share of the
+frame): boxes of 4 % or more (2675 of 3722) are found 97.0 % of the time by K-means, 99.3 % by this
+rule; 2-4 % (506) 78.7 and 90.1 %; 1-2 % (325) 45.5 and 56.6 %; under 1 % (216) 19.9 and 20.4 %. Of the
+313 boxes under 2 % that this rule misses, 136 lie (60 % of their area) inside a K-means box holding
+another ground-truth box too: sub-branch openings seen apart inside one dark orifice that K-means
+boxes whole, of which one box per lumen can match only one; 92 lie in no K-means box (small holes the
+darkest cluster leaves out); 85 alone inside a K-means box far larger than they are. So most of the
+recall still missing (228 of 313) needs lumens the paper's detector does not find, not better boxes for
+those it finds. And the localizer's losses with this module's detector anchored on K-means boxes
+(replayed, BT+D, against K-means: test01 98.9 -> 95.5, test02 94.8 -> 92.1, test04 93.3 -> 91.1, test07
+94.6 -> 89.4 %) come from a few entries each, read at the wrong time: TriLUL never entered in test01
+(LMB to the end), RMB entered 16 frames late in test02, TRA -> RMB 11 frames early and RLL7 never
+entered in test07, in test04 a step back from RMB to TRA for 22 frames; before test01's missed entry,
+module B gave the lumens other labels than it gives the K-means lumens (inside LMB the lower lumen
+TriLUL instead of LB4+5, the upper one none instead of LB3).
+
 The mechanism, diagnosed on the training sequence train02 (BT+D 90.8 -> 63.2 % with this detector):
 inside RMB the K-means detector also boxes the right upper lobe's orifice at the image edge, which the
 ground truth (:mod:`envs.groundtruth`: surface deeper than 2.5 times the median depth, at least 0.2 % of
