@@ -31,7 +31,7 @@ $(STAMP): pyproject.toml
 run: setup
 	$(PY) -m envs.run --target LB4+5 --video runs/LB4+5.mp4 --json runs/LB4+5.json
 
-# Two pytest workers (pytest-xdist): the suite is CPU-bound and single-threaded per test, so on the
+# Two pytest workers (pytest-xdist): the suite is CPU-bound and mostly single-threaded, so on the
 # 2-core CI machine this halves its time (7.5 -> 4 minutes); `pytest FILE` alone still runs serially.
 TEST_WORKERS ?= 2
 
