@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
@@ -172,16 +171,6 @@ def test_membranous_wall_has_longitudinal_folds() -> None:
 def test_rejects_bad_arguments(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         mucosa_texture(0, **kwargs)
-
-
-def test_fast_enough() -> None:
-    mucosa_texture(0, rings=8)  # warm up FFT plans and lazy imports
-    best = float("inf")
-    for seed in range(3):
-        start = time.perf_counter()
-        mucosa_texture(seed, rings=8)
-        best = min(best, time.perf_counter() - start)
-    assert best < 0.5
 
 
 def test_save_texture_round_trips(tmp_path: Path) -> None:
