@@ -28,6 +28,10 @@ Reported, and how:
   al.), and at the stricter detection convention IoU > 0.5. 0.3 is the primary figure: the detector
   boxes the darkest cluster, the deep part of an orifice, while the ground truth boxes the whole region
   deeper than the wall around the camera, so well-placed detections are systematically somewhat smaller.
+* **Perfect detection** (``--detector truth``): BT, BT+D and B1-B3 track the sequence's own ground-truth
+  boxes (``lumens.json``, which must then list every frame) instead of a detector's, so that what is
+  left of their error is modules B-D's (or the ground truth's idea of a lumen). The detection table is
+  not reported then (it would compare the ground truth with itself).
 * **Plots** (Fig. 5): per sequence, the node over time (frames on the x axis, nodes on the y axis in
   the tree's order, root at the top) for the truth and each method; methods are offset vertically by a
   few hundredths of a row so that coinciding lines stay visible.
@@ -87,6 +91,40 @@ class Localizer(Protocol):
 
 class InputError(ValueError):
     """Bad command-line input; reported as one line with exit status 2."""
+
+
+class GroundTruthBoxes:
+    """Module A replaced by the ground truth (``--detector truth``): each call returns the boxes last
+    given to :meth:`show`, the current frame's ground-truth lumens, each its own tracking anchor.
+
+    An analysis tool for recorded sequences only, not a detector: it reads the recording, not the image.
+    """
+
+    def __init__(self) -> None:
+        self._boxes: list[Box] = []
+
+    def show(self, boxes: Sequence[Box]) -> None:
+        """Set the boxes the next calls return (the frame about to be given to the localizers)."""
+        self._boxes = list(boxes)
+
+    def __call__(self, frame: np.ndarray) -> list[Box]:
+        return list(self._boxes)
+
+    def detect_gray(self, gray: np.ndarray) -> list[Box]:
+        return list(self._boxes)
+
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        return list(self._boxes), list(self._boxes)
+
+
+def check_truth_boxes(rec: Recording) -> None:
+    """Raise InputError unless ``rec``'s ``lumens.json`` lists every frame (``--detector truth`` needs it)."""
+    if rec.lumens is None:
+        raise InputError(f"{rec.path}: no lumens.json; --detector truth needs the ground-truth boxes of every frame")
+    missing = [i for i in rec.frame_indices if i not in rec.lumens]
+    if missing:
+        raise InputError(f"{rec.path}: lumens.json lists no boxes for {len(missing)} of its frames (the first: "
+                         f"{missing[0]}); --detector truth needs every frame")
 
 
 # ------------------------------------------------------------------------------------------- methods
@@ -222,15 +260,20 @@ class SequenceResult:
 
 def evaluate_recording(
     rec: Recording, localizers: dict[str, Localizer], detector: Detector | None,
-    progress: Callable[[], None] | None = None,
+    progress: Callable[[], None] | None = None, truth: GroundTruthBoxes | None = None,
 ) -> SequenceResult:
-    """Run every localizer over ``rec`` (reset first) and the detector over its annotated frames."""
+    """Run every localizer over ``rec`` (reset first) and the detector over its annotated frames;
+    ``truth``, when the localizers track the ground truth, is shown each frame's boxes first."""
+    if truth is not None:
+        check_truth_boxes(rec)
     for loc in localizers.values():
         loc.reset()
     predictions: dict[str, list[str]] = {m: [] for m in localizers}
     seconds: dict[str, list[float]] = {m: [] for m in localizers}
     detection = DetectionCounts() if detector is not None and rec.lumens is not None else None
     for index, frame in zip(rec.frame_indices, rec.frames()):
+        if truth is not None and rec.lumens is not None:
+            truth.show(rec.lumens[index])
         for method, loc in localizers.items():
             t0 = perf_counter()
             estimate = loc.update(frame)
@@ -308,6 +351,9 @@ def format_tables(report: dict[str, Any]) -> str:
 
     thresholds = report["detection_iou_thresholds"]
     out.write("\nLumen detection, module A (Table II style): precision / recall (%) at IoU above each threshold\n")
+    if report.get("detector") == "truth":
+        out.write("not evaluated: with --detector truth the localizers track the ground-truth boxes themselves\n")
+        return out.getvalue()
     head = "".join(f"{'P@' + str(t):>8}{'R@' + str(t):>8}" for t in thresholds)
     out.write(f"{'Sequence':<{width}}{'frames':>8}{'truth':>8}{'found':>8}{head}{'ms':>8}\n")
     rows = [(s["name"], s["detection"]) for s in seqs] + [("All (pooled)", report["detection"])]
@@ -401,7 +447,7 @@ JSON report (--json): {"format": "bronchotop-evaluation-v1", "methods": [run met
 "accuracy": {method: fraction}, "latency_ms": {method: median ms}, "detection": null or DET}],
 "average_accuracy": {method: mean over sequences}, "latency_ms": {method: {"median": ms, "frames": n}},
 "detection": pooled DET or null, "detection_iou_thresholds": [0.3, 0.5], "predictions_method": method or null,
-"detector": "kmeans" or "levelset"}
+"detector": "kmeans", "levelset", "refit" or "truth"}
 with DET = {"frames", "ground_truth", "detections", "latency_ms", "iou": {"0.3": {"matched", "precision",
 "recall"}, "0.5": {...}}} (precision/recall null when undefined). Exit status 2 on bad input."""
 
@@ -425,10 +471,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="method whose predictions --predictions writes (default: BT+D if run, else the first)")
     parser.add_argument("--siamese-weights", type=Path, metavar="PT", help="BT+D weights (default localization/weights/siamese.pt)")
     parser.add_argument("--cnn-weights", type=Path, metavar="PT", help="B4 weights (default localization/weights/cnn.pt)")
-    parser.add_argument("--detector", choices=DETECTORS, default="kmeans",
+    parser.add_argument("--detector", choices=(*DETECTORS, "truth"), default="kmeans",
                         help="module A's detector for BT, BT+D, B1-B3 and the detection table: kmeans (default, the "
-                        "paper's darkest K-means cluster), levelset (learned level-set components) or refit (the "
-                        "K-means lumens boxed by their best level-set component; both localization.level_sets)")
+                        "paper's darkest K-means cluster), levelset (learned level-set components), refit (the "
+                        "K-means lumens boxed by their best level-set component; both localization.level_sets), or "
+                        "truth (no detector: the localizers track each frame's ground-truth boxes from lumens.json, "
+                        "to see their accuracy with perfect detection; no detection table)")
     parser.add_argument("--detector-weights", type=Path, metavar="NPZ",
                         help="lumen scorer for --detector levelset or refit (default localization/weights/lumen_scorer.npz)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for BT+D and B4 (default 1)")
@@ -449,8 +497,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             if rec.name in names and (args.plots or args.predictions):
                 raise InputError(f"two sequences named {rec.name} ({names[rec.name]}, {rec.path}): output files would clash")
             names[rec.name] = rec.path
+        truth = None
+        if args.detector == "truth":
+            if args.detector_weights is not None:
+                raise InputError("--detector-weights is for --detector levelset or refit")
+            for rec in recordings:
+                check_truth_boxes(rec)
+            truth = GroundTruthBoxes()
         try:
-            detector = make_detector(args.detector, args.detector_weights)
+            detector = truth if truth is not None else make_detector(args.detector, args.detector_weights)
         except ValueError as exc:
             raise InputError(str(exc)) from None
         localizers, skipped = build_localizers(methods, tree, args.siamese_weights, args.cnn_weights, detector)
@@ -460,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         target = args.predictions_method or ("BT+D" if "BT+D" in run else run[0])
         if args.predictions is not None and target not in run:
             raise InputError(f"--predictions-method {target} was skipped: {skipped[target]}")
-        if not any(r.lumens is not None for r in recordings):
+        if truth is not None or not any(r.lumens is not None for r in recordings):
             detector = None
         results = []
         with torch_threads(args.threads), tqdm(total=sum(len(r) for r in recordings), unit="frame",
@@ -468,7 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for rec in recordings:
                 bar.set_description(rec.name)
                 try:
-                    results.append(evaluate_recording(rec, localizers, detector, progress=bar.update))
+                    results.append(evaluate_recording(rec, localizers, detector, progress=bar.update, truth=truth))
                 except SequenceError:
                     raise
                 except ValueError as exc:  # a frame the localizers refuse (e.g. its size changed)

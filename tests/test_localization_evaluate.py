@@ -261,3 +261,65 @@ def test_levelset_detector_serves_the_localizers_and_the_detection_table(dataset
     detector = make_detector("levelset")
     built, _ = evaluate.build_localizers(["BT", "B1"], tree, detector=detector)
     assert built["BT"].detector is detector and built["B1"].detector is detector
+
+
+class _ActiveBoxes:
+    """A localizer as the evaluation runs it, keeping the boxes of its active tracks at every frame."""
+
+    def __init__(self, localizer: evaluate.Localizer) -> None:
+        self.localizer, self.boxes = localizer, []
+
+    def reset(self) -> None:
+        self.localizer.reset()
+
+    def update(self, frame: np.ndarray):
+        estimate = self.localizer.update(frame)
+        self.boxes.append({t.box for t in estimate.tracks if t.active})
+        return estimate
+
+
+def test_truth_detector_feeds_each_frames_ground_truth_boxes_to_the_localizers(dataset, tree):
+    rec = load_recording(dataset / "test" / "seq_a", tree)
+    truth = evaluate.GroundTruthBoxes()
+    built, _ = evaluate.build_localizers(["BT", "B1"], tree, detector=truth)
+    watched = {m: _ActiveBoxes(loc) for m, loc in built.items()}
+    result = evaluate.evaluate_recording(rec, watched, None, truth=truth)
+    assert result.detection is None and set(result.predictions) == {"BT", "B1"}
+    for w in watched.values():
+        assert len(w.boxes) == len(rec)
+        for index, active in zip(rec.frame_indices, w.boxes):
+            assert active <= set(rec.lumens[index])  # tracked boxes are this frame's truth, not last frame's
+        assert sum(len(a) for a in w.boxes) >= len(rec)  # and lumens are tracked on most frames
+
+
+def test_cli_with_the_truth_detector_reports_accuracy_and_no_detection_table(dataset, tmp_path, capsys):
+    code, out, _ = run_cli(capsys, "--data", str(dataset / "test" / "seq_a"), "--methods", "BT,B1",
+                           "--detector", "truth", "--json", str(tmp_path / "r.json"))
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert code == 0 and report["detector"] == "truth" and report["detection"] is None
+    assert set(report["average_accuracy"]) == {"BT", "B1"}
+    assert "not evaluated: with --detector truth" in out and "P@0.3" not in out
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--detector", "truth"], "seq_b: no lumens.json; --detector truth needs the ground-truth boxes"),
+        (["--detector", "truth", "--detector-weights", "s.npz"], "--detector-weights is for --detector levelset"),
+    ],
+)
+def test_truth_detector_refuses_what_it_cannot_use(dataset, tmp_path, capsys, args, fragment):
+    code, stdout, err = run_cli(capsys, "--data", str(dataset), "--methods", "B1", "--json",
+                                str(tmp_path / "r.json"), *args)
+    assert code == 2 and stdout == "" and len(err.strip().splitlines()) == 1 and fragment in err
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_truth_detector_needs_boxes_for_every_frame(tmp_path, capsys):
+    d = write_sequence(tmp_path / "seq")
+    path = d / "lumens.json"
+    entries = json.loads(path.read_text())
+    entries["frames"] = entries["frames"][:-1]
+    path.write_text(json.dumps(entries))
+    code, _, err = run_cli(capsys, "--data", str(d), "--methods", "B1", "--detector", "truth")
+    assert code == 2 and f"lists no boxes for 1 of its frames (the first: {len(entries['frames'])})" in err
