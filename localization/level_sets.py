@@ -174,6 +174,16 @@ replayed on the training and switch sequences, scratch: on the ground-truth boxe
 points 86.5 % against 86.2 at the defaults, train02 still 64 %; on this detector's boxes 84.6 against
 84.2 %; K-means 87.7 % at the defaults, 88.1 at its best). What the ground truth calls a lumen and what modules
 B-D were built on differ, so closing the last points of detection against it costs localization.
+
+Module B on this detector's boxes (session 26, scratch; BT+D replayed on the 17 test, training and
+switch sequences, mean 86.1 %, K-means 90.7 %): choosing the layout by its fit (rounded to 0.1) before
+its size, 88.8 % (train02 63 -> 84 %); also handing a lost label over to a lone lumen 80 % inside its
+box instead of 90 % (``HAND_OVER_INSIDE``), 90.5 % (test02 64 -> 94 %: at the carina the RMB lumen's
+box shrinks to 86 % inside its lost one), the forward-only test sequences 94.7 %. The same two rules
+cost the K-means boxes BT's test04 and train02 (93 -> 80 %, 91 -> 60 %; BT+D's mean unchanged), and in
+closed loop (``agents.evaluate --policy scripted --anatomies 51-60 --detector levelset``, stopped after
+51 episodes) this detector with them reached 32 of 51 targets against K-means' 48 of the same 51, the
+right lung lost on anatomies 51-53 (RMB itself on 52 and 53): parity in replay does not carry over.
 """
 
 from __future__ import annotations
