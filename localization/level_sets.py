@@ -182,8 +182,9 @@ box instead of 90 % (``HAND_OVER_INSIDE``), 90.5 % (test02 64 -> 94 %: at the ca
 box shrinks to 86 % inside its lost one), the forward-only test sequences 94.7 %. The same two rules
 cost the K-means boxes BT's test04 and train02 (93 -> 80 %, 91 -> 60 %; BT+D's mean unchanged), and in
 closed loop (``agents.evaluate --policy scripted --anatomies 51-60 --detector levelset``, stopped after
-51 episodes) this detector with them reached 32 of 51 targets, without them 42 (118 of all 140, as in
-session 18), K-means 48 of the same 51; the right lung lost on anatomies 51-53 (RMB itself on 52 and
+51 episodes) this detector with them reached 32 of 51 targets, without them 42 (118 of all 140, SPL
+0.81, as in session 18; ``benchmarks/results/navigation_scripted_anatomies_51-60_levelset.json``),
+K-means 48 of the same 51; the right lung lost on anatomies 51-53 (RMB itself on 52 and
 53): the gain in replay turns into a loss in closed loop.
 """
 
