@@ -1,12 +1,16 @@
 """Module A's detectors by name, for the command lines: ``kmeans`` (the paper's), ``levelset`` (learned) and
-``refit`` (the paper's lumens, learned boxes)."""
+``refit`` (the paper's lumens, learned boxes); and, for replaying recorded sequences only, the ground truth
+in their place (:class:`GroundTruthBoxes`)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from localization.detection import LumenDetector
-from localization.types import Detector
+from localization.types import Box, Detector
 
 DETECTORS = ("kmeans", "levelset", "refit")
 """``kmeans``: :class:`~localization.detection.LumenDetector`, BronchoTop's default; ``levelset``:
@@ -36,3 +40,41 @@ def make_detector(name: str, weights: str | Path | None = None) -> Detector:
         return (LevelSetDetector if name == "levelset" else RefitDetector)(weights if weights is not None else DEFAULT_WEIGHTS)
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from None
+
+
+class GroundTruthBoxes:
+    """Module A replaced by the ground truth (``--detector truth`` of :mod:`localization.evaluate` and
+    :mod:`localization.tuning`): each call returns the boxes last given to :meth:`show`, the current
+    frame's ground-truth lumens, each its own tracking anchor.
+
+    An analysis tool for recorded sequences only, not a detector: it reads the recording, not the image,
+    so it is not one of :data:`DETECTORS` (a closed-loop episode has no recording to read).
+    """
+
+    def __init__(self) -> None:
+        self._boxes: list[Box] = []
+
+    def show(self, boxes: Sequence[Box]) -> None:
+        """Set the boxes the next calls return (the frame about to be given to the localizers)."""
+        self._boxes = list(boxes)
+
+    def __call__(self, frame: np.ndarray) -> list[Box]:
+        return list(self._boxes)
+
+    def detect_gray(self, gray: np.ndarray) -> list[Box]:
+        return list(self._boxes)
+
+    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        return list(self._boxes), list(self._boxes)
+
+
+def check_truth(name: str, lumens: Mapping[int, Sequence[Box]] | None, indices: Sequence[int]) -> None:
+    """Raise a one-line ValueError, naming ``name``, unless ``lumens`` (ground-truth boxes by frame index,
+    None for a sequence without ``lumens.json``) lists every frame of ``indices``: :class:`GroundTruthBoxes`
+    needs them all."""
+    if lumens is None:
+        raise ValueError(f"{name}: no lumens.json; --detector truth needs the ground-truth boxes of every frame")
+    missing = [i for i in indices if i not in lumens]
+    if missing:
+        raise ValueError(f"{name}: lumens.json lists no boxes for {len(missing)} of its frames (the first: "
+                         f"{missing[0]}); --detector truth needs every frame")

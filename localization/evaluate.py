@@ -64,7 +64,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from localization.baselines import RULES, tracking_baseline
-from localization.detectors import DETECTORS, make_detector
+from localization.detectors import DETECTORS, GroundTruthBoxes, check_truth, make_detector
 from localization.pipeline import BronchoTop
 from localization.sequences import Recording, SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
@@ -91,40 +91,6 @@ class Localizer(Protocol):
 
 class InputError(ValueError):
     """Bad command-line input; reported as one line with exit status 2."""
-
-
-class GroundTruthBoxes:
-    """Module A replaced by the ground truth (``--detector truth``): each call returns the boxes last
-    given to :meth:`show`, the current frame's ground-truth lumens, each its own tracking anchor.
-
-    An analysis tool for recorded sequences only, not a detector: it reads the recording, not the image.
-    """
-
-    def __init__(self) -> None:
-        self._boxes: list[Box] = []
-
-    def show(self, boxes: Sequence[Box]) -> None:
-        """Set the boxes the next calls return (the frame about to be given to the localizers)."""
-        self._boxes = list(boxes)
-
-    def __call__(self, frame: np.ndarray) -> list[Box]:
-        return list(self._boxes)
-
-    def detect_gray(self, gray: np.ndarray) -> list[Box]:
-        return list(self._boxes)
-
-    def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
-        return list(self._boxes), list(self._boxes)
-
-
-def check_truth_boxes(rec: Recording) -> None:
-    """Raise InputError unless ``rec``'s ``lumens.json`` lists every frame (``--detector truth`` needs it)."""
-    if rec.lumens is None:
-        raise InputError(f"{rec.path}: no lumens.json; --detector truth needs the ground-truth boxes of every frame")
-    missing = [i for i in rec.frame_indices if i not in rec.lumens]
-    if missing:
-        raise InputError(f"{rec.path}: lumens.json lists no boxes for {len(missing)} of its frames (the first: "
-                         f"{missing[0]}); --detector truth needs every frame")
 
 
 # ------------------------------------------------------------------------------------------- methods
@@ -265,7 +231,7 @@ def evaluate_recording(
     """Run every localizer over ``rec`` (reset first) and the detector over its annotated frames;
     ``truth``, when the localizers track the ground truth, is shown each frame's boxes first."""
     if truth is not None:
-        check_truth_boxes(rec)
+        check_truth(str(rec.path), rec.lumens, rec.frame_indices)
     for loc in localizers.values():
         loc.reset()
     predictions: dict[str, list[str]] = {m: [] for m in localizers}
@@ -502,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.detector_weights is not None:
                 raise InputError("--detector-weights is for --detector levelset or refit")
             for rec in recordings:
-                check_truth_boxes(rec)
+                check_truth(str(rec.path), rec.lumens, rec.frame_indices)
             truth = GroundTruthBoxes()
         try:
             detector = truth if truth is not None else make_detector(args.detector, args.detector_weights)

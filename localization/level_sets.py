@@ -169,10 +169,10 @@ BT,BT+D,B1,B2,B3 --detector truth``: the localizers track each frame's ground-tr
 91.4 / 93.2 % on the test sequences against 94.8 / 95.0 % with K-means (B1 87.2 against 83.0, B3 85.1
 against 81.1), on the training and switch sequences BT 86.2 against 87.7 %, train02 64.0 against 90.7 %
 by the mechanism above: inside RMB the ground truth has one lumen, BI's far end, and BI's entry is not
-read. Re-tuning the filter constants does not recover it (:data:`~localization.tuning.LOCALIZER_GRID`
-replayed on the training and switch sequences, scratch: on the ground-truth boxes the best of its 288
-points 86.5 % against 86.2 at the defaults, train02 still 64 %; on this detector's boxes 84.6 against
-84.2 %; K-means 87.7 % at the defaults, 88.1 at its best). What the ground truth calls a lumen and what modules
+read. Re-tuning the filter constants does not recover it (``python -m localization.tuning --data
+data/sim/train data/sim/switch --stage localizer --detector truth``, or ``levelset``: on the ground-truth
+boxes it picks 86.4 % (the best of the 288 points 86.5) against 86.2 at the defaults, train02 still 64 %; on this
+detector's boxes 84.6 against 84.2 %; K-means 87.7 % at the defaults, 88.1 at its best). What the ground truth calls a lumen and what modules
 B-D were built on differ, so closing the last points of detection against it costs localization.
 
 Module B on this detector's boxes (session 26, scratch; BT+D replayed on the 17 test, training and

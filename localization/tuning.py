@@ -1,6 +1,7 @@
 """Choose BronchoTop's parameters on training sequences, reproducibly: small grid searches that print accuracy.
 
     python -m localization.tuning --data data/sim/train [--stage detection|localizer|switch|all]
+                                  [--detector kmeans|levelset|refit|truth]
 
 Only training sequences may be given (the point is to never choose a parameter by test accuracy); the
 command refuses folders whose ``meta.json`` says ``"split": "test"``. Stages:
@@ -15,7 +16,10 @@ command refuses folders whose ``meta.json`` says ``"split": "test"``. Stages:
 * ``switch``: full BronchoTop (A+B+C+D) with the trained siamese network, over the verifier's hold
   length ``n_f`` and its threshold (the checkpoint's, chosen on held-out pairs, and a few around it).
 
-Every stage prints one line per grid point and the best one; the chosen values are the documented
+``--detector`` gives the localizer and switch stages another module A (:mod:`localization.detectors`;
+``truth``: each frame's ground-truth boxes, to see which constants suit perfect detection); the K-means
+candidates of the localizer stage and the detection stage, which tunes the K-means detector, are then
+left out. Every stage prints one line per grid point and the best one; the chosen values are the documented
 defaults of the classes (see their docstrings for the numbers this printed when they were chosen).
 Ties are broken towards the earlier grid point, which lists the simpler or paper-like value first.
 
@@ -44,10 +48,11 @@ from typing import Any
 import numpy as np
 
 from localization.detection import LumenDetector
+from localization.detectors import DETECTORS, GroundTruthBoxes, check_truth, make_detector
 from localization.evaluate import count_matches
 from localization.sequences import find_sequences, load_recording
 from localization.tree import AirwayTree
-from localization.types import Box
+from localization.types import Box, Detector
 
 
 @dataclass
@@ -126,21 +131,28 @@ class Replay:
     _j: int = 0
 
     @classmethod
-    def record(cls, seqs: Sequence[LoadedSequence], detector: LumenDetector | None = None,
+    def record(cls, seqs: Sequence[LoadedSequence], detector: Detector | None = None,
                small_size: int = 64) -> Replay:
+        """Boxes of ``detector`` (default the K-means one; a :class:`GroundTruthBoxes` is shown each
+        frame's ground-truth boxes) and the flow, for every frame of ``seqs``."""
         import cv2
 
         from localization.detection import to_gray
         from localization.flow import DISFlow
 
         detector = detector if detector is not None else LumenDetector()
+        truth = isinstance(detector, GroundTruthBoxes)
         replay = cls()
         for seq in seqs:
+            if truth:
+                check_truth(seq.name, seq.lumens, seq.indices)
             dis = DISFlow()
             prev = None
             replay.boxes[seq.name], replay.flows[seq.name] = [], []
-            for frame in seq.frames:
+            for index, frame in zip(seq.indices, seq.frames):
                 gray = to_gray(frame)
+                if truth and seq.lumens is not None:
+                    detector.show(seq.lumens[index])
                 small = cv2.resize(gray, (small_size, small_size), interpolation=cv2.INTER_AREA)
                 replay.boxes[seq.name].append(detector.detect_anchored(gray))
                 if prev is not None:
@@ -278,17 +290,18 @@ def _summary(seqs: Sequence[LoadedSequence], accs: Sequence[float]) -> str:
 
 def tune_localizer(seqs: Sequence[LoadedSequence], grid: Mapping[str, Sequence[Any]] = LOCALIZER_GRID,
                    detectors: Sequence[Mapping[str, Any]] = DETECTOR_CANDIDATES,
-                   out: Callable[[str], None] = print) -> dict[str, Any]:
-    """BT (A+B+C) mean accuracy: each candidate detector at the default filter, then the grid with the
-    default detector, on replayed detections and flow. Returns the best grid point."""
-    for det in detectors:
+                   out: Callable[[str], None] = print, detector: Detector | None = None) -> dict[str, Any]:
+    """BT (A+B+C) mean accuracy: each candidate K-means detector at the default filter, then the grid
+    with the default detector, on replayed detections and flow. Returns the best grid point. With
+    ``detector``, the grid alone, on that detector's boxes."""
+    for det in detectors if detector is None else ():
         replay = Replay.record(seqs, LumenDetector(**det))
         accs = replay_accuracies(lambda **kw: _make_bt({}, use_switch_verification=False, **kw), replay, seqs)
         out(f"localizer detector {dict(det)}  " + _summary(seqs, accs))
     lags = label_lags(seqs)
     low, high = (min(lags), max(lags)) if lags else (0, 10**9)
     out(f"label delays after the sibling lumen left the view: {lags} frames")
-    replay = Replay.record(seqs)
+    replay = Replay.record(seqs, detector)
     points = grid_points(grid)
     means: dict[tuple[Any, ...], float] = {}
     allowed = []
@@ -364,13 +377,14 @@ def neighbourhood_mean(point: Mapping[str, Any], grid: Mapping[str, Sequence[Any
 
 
 def tune_switch(seqs: Sequence[LoadedSequence], weights: str | Path | None = None,
-                grid: Mapping[str, Sequence[Any]] = SWITCH_GRID, out: Callable[[str], None] = print
-                ) -> dict[str, Any]:
-    """BT+D mean accuracy over the verifier's parameters (default BT parameters); also prints BT."""
+                grid: Mapping[str, Sequence[Any]] = SWITCH_GRID, out: Callable[[str], None] = print,
+                detector: Detector | None = None) -> dict[str, Any]:
+    """BT+D mean accuracy over the verifier's parameters (default BT parameters); also prints BT.
+    ``detector``: module A (default the K-means one)."""
     from localization.switch import DEFAULT_WEIGHTS, SwitchVerifier
 
     path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
-    replay = Replay.record(seqs)
+    replay = Replay.record(seqs, detector)
     accs = replay_accuracies(lambda **kw: _make_bt({}, use_switch_verification=False, **kw), replay, seqs)
     out("switch BT (no D)  " + _summary(seqs, accs))
     points = grid_points(grid)
@@ -393,9 +407,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--stage", choices=("detection", "localizer", "switch", "all"), default="all")
     parser.add_argument("--weights", type=Path, default=None,
                         help="siamese checkpoint for the switch stage (default localization/weights/siamese.pt)")
+    parser.add_argument("--detector", choices=(*DETECTORS, "truth"), default="kmeans",
+                        help="module A for the localizer and switch stages: kmeans (default), levelset, refit, or "
+                        "truth (each frame's ground-truth boxes from lumens.json); the detection stage always "
+                        "tunes the K-means detector and runs only with kmeans")
     args = parser.parse_args(argv)
     try:
         seqs = load_sequences(args.data)
+        detector: Detector | None = None
+        if args.detector != "kmeans":
+            if args.stage in ("detection", "all"):
+                raise ValueError(f"--detector {args.detector} is for --stage localizer or switch (the detection "
+                                 "stage tunes the K-means detector)")
+            if args.detector == "truth":
+                for seq in seqs:
+                    check_truth(seq.name, seq.lumens, seq.indices)
+                detector = GroundTruthBoxes()
+            else:
+                detector = make_detector(args.detector)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -407,9 +436,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.stage in ("detection", "all"):
         tune_detection(seqs, out=out)
     if args.stage in ("localizer", "all"):
-        tune_localizer(seqs, out=out)
+        tune_localizer(seqs, out=out, detector=detector)
     if args.stage in ("switch", "all"):
-        tune_switch(seqs, args.weights, out=out)
+        tune_switch(seqs, args.weights, out=out, detector=detector)
     return 0
 
 

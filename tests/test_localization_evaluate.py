@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from localization import evaluate
-from localization.detectors import make_detector
+from localization.detectors import GroundTruthBoxes, make_detector
 from localization.evaluate import count_matches, main
 from localization.sequences import SequenceError, find_sequences, load_recording, write_recording
 from localization.synthetic import CARINA, synthetic_frame, warp, warp_box
@@ -280,7 +280,7 @@ class _ActiveBoxes:
 
 def test_truth_detector_feeds_each_frames_ground_truth_boxes_to_the_localizers(dataset, tree):
     rec = load_recording(dataset / "test" / "seq_a", tree)
-    truth = evaluate.GroundTruthBoxes()
+    truth = GroundTruthBoxes()
     built, _ = evaluate.build_localizers(["BT", "B1"], tree, detector=truth)
     watched = {m: _ActiveBoxes(loc) for m, loc in built.items()}
     result = evaluate.evaluate_recording(rec, watched, None, truth=truth)
