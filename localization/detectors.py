@@ -12,6 +12,8 @@ import numpy as np
 from localization.detection import LumenDetector
 from localization.types import Box, Detector
 
+_WEIGHTS_ONLY = "--detector-weights is for --detector levelset or refit"
+
 DETECTORS = ("kmeans", "levelset", "refit")
 """``kmeans``: :class:`~localization.detection.LumenDetector`, BronchoTop's default; ``levelset``:
 :class:`~localization.level_sets.LevelSetDetector`; ``refit``: :class:`~localization.level_sets.RefitDetector`."""
@@ -32,7 +34,7 @@ def make_detector(name: str, weights: str | Path | None = None) -> Detector:
     """
     if check_detector(name) == "kmeans":
         if weights is not None:
-            raise ValueError("--detector-weights is for --detector levelset or refit")
+            raise ValueError(_WEIGHTS_ONLY)
         return LumenDetector()
     from localization.level_sets import DEFAULT_WEIGHTS, LevelSetDetector, RefitDetector
 
@@ -66,6 +68,20 @@ class GroundTruthBoxes:
 
     def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
         return list(self._boxes), list(self._boxes)
+
+
+REPLAY_DETECTORS = (*DETECTORS, "truth")
+"""The names :func:`make_replay_detector` takes: :data:`DETECTORS`, and ``truth`` for :class:`GroundTruthBoxes`."""
+
+
+def make_replay_detector(name: str, weights: str | Path | None = None) -> Detector:
+    """:func:`make_detector`'s detector, or for ``truth`` a :class:`GroundTruthBoxes` (commands that
+    replay recorded sequences); one-line ValueErrors as there, and for weights given to ``truth``."""
+    if name != "truth":
+        return make_detector(name, weights)
+    if weights is not None:
+        raise ValueError(_WEIGHTS_ONLY)
+    return GroundTruthBoxes()
 
 
 def check_truth(name: str, lumens: Mapping[int, Sequence[Box]] | None, indices: Sequence[int]) -> None:

@@ -64,7 +64,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from localization.baselines import RULES, tracking_baseline
-from localization.detectors import DETECTORS, GroundTruthBoxes, check_truth, make_detector
+from localization.detectors import REPLAY_DETECTORS, GroundTruthBoxes, check_truth, make_replay_detector
 from localization.pipeline import BronchoTop
 from localization.sequences import Recording, SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
@@ -437,7 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="method whose predictions --predictions writes (default: BT+D if run, else the first)")
     parser.add_argument("--siamese-weights", type=Path, metavar="PT", help="BT+D weights (default localization/weights/siamese.pt)")
     parser.add_argument("--cnn-weights", type=Path, metavar="PT", help="B4 weights (default localization/weights/cnn.pt)")
-    parser.add_argument("--detector", choices=(*DETECTORS, "truth"), default="kmeans",
+    parser.add_argument("--detector", choices=REPLAY_DETECTORS, default="kmeans",
                         help="module A's detector for BT, BT+D, B1-B3 and the detection table: kmeans (default, the "
                         "paper's darkest K-means cluster), levelset (learned level-set components), refit (the "
                         "K-means lumens boxed by their best level-set component; both localization.level_sets), or "
@@ -463,17 +463,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             if rec.name in names and (args.plots or args.predictions):
                 raise InputError(f"two sequences named {rec.name} ({names[rec.name]}, {rec.path}): output files would clash")
             names[rec.name] = rec.path
-        truth = None
-        if args.detector == "truth":
-            if args.detector_weights is not None:
-                raise InputError("--detector-weights is for --detector levelset or refit")
-            for rec in recordings:
-                check_truth(str(rec.path), rec.lumens, rec.frame_indices)
-            truth = GroundTruthBoxes()
         try:
-            detector = truth if truth is not None else make_detector(args.detector, args.detector_weights)
+            detector = make_replay_detector(args.detector, args.detector_weights)
         except ValueError as exc:
             raise InputError(str(exc)) from None
+        truth = detector if isinstance(detector, GroundTruthBoxes) else None
+        if truth is not None:
+            for rec in recordings:
+                check_truth(str(rec.path), rec.lumens, rec.frame_indices)
         localizers, skipped = build_localizers(methods, tree, args.siamese_weights, args.cnn_weights, detector)
         if not localizers:
             raise InputError("no method can run: " + "; ".join(f"{m} {why}" for m, why in skipped.items()))
