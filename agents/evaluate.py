@@ -33,7 +33,7 @@ from envs.appearance import APPEARANCE_HELP, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
 from envs.run import PER_STEP_KEYS, add_policy_arguments, episode_observation, run_episode
-from localization.detectors import make_detector
+from localization.detectors import make_module_a
 
 EVAL_ANATOMIES = tuple(range(101, 111))
 
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     except argparse.ArgumentTypeError as exc:
         return fail(f"--appearance: {exc}")
     try:
-        make_detector(args.detector)  # the level-set weights are there and readable
+        make_module_a(args.detector)  # the level-set weights are there and readable
     except ValueError as exc:
         return fail(f"--detector {args.detector}: {exc}")
     settings = Settings(args.policy, str(args.ppo) if args.policy == "ppo" else None, args.localize, args.max_steps, args.seed,

@@ -15,10 +15,11 @@ from envs.anatomy.registry import load_anatomy
 from envs.appearance import Appearance, AppearanceConfig, as_config
 from envs.breathing import Breathing, BreathingConfig, BreathingField
 from envs.camera import TipCamera
+from envs.groundtruth import Lumen, LumenOracle
 from envs.observations import ObservationContext, ScopeState, make_observation
 from envs.scene import TENDONS, SceneLayout, build_scene
 from localization.tree import AirwayTree
-from localization.types import Estimate
+from localization.types import Box, Estimate
 
 FRAME_RATE = 30.0
 
@@ -86,8 +87,10 @@ class BronchoscopyEnv(gym.Env):
     ``appearance`` (randomized light, optics, sensor and mucosa: "none", "mild", "strong", "LEVEL:FACTOR,..."
     or an :class:`envs.appearance.AppearanceConfig`; drawn at reset; default "none" = the nominal frames),
     ``detector`` (module A of the topological observation's localizer, :mod:`localization.detectors`:
-    "kmeans", the paper's and the default, "levelset", the learned one with its shipped weights, or "refit",
-    the K-means lumens boxed by the learned one).
+    "kmeans", the paper's and the default, "levelset", the learned one with its shipped weights, "refit",
+    the K-means lumens boxed by the learned one, or "truth", no detector: the localizer tracks the ground-truth
+    lumens of :meth:`visible_lumens`, so the observation then holds simulator ground truth; an analysis
+    setting, navigation with perfect detection).
 
     ## Version history
     - v0: first release (default observation ``topological``).
@@ -109,9 +112,9 @@ class BronchoscopyEnv(gym.Env):
         appearance: str | AppearanceConfig = "none",
         detector: str = "kmeans",
     ) -> None:
-        from localization.detectors import check_detector
+        from localization.detectors import check_module_a
 
-        check_detector(detector)  # built at the first reset, by the topological observation
+        check_module_a(detector)  # built at the first reset, by the topological observation
         self.tree = tree or AirwayTree.load()
         self.target = self.tree.resolve_target(target)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -136,11 +139,13 @@ class BronchoscopyEnv(gym.Env):
         if self.frame_skip < 1:
             raise ValueError(f"frame_skip must be >= 1, got {frame_skip!r}")
         self.dt = self.frame_skip * self.model.opt.timestep
-        self._obs = make_observation(observation, ObservationContext(*self.image_size, self.tree, lambda: self.target, detector))
+        self._obs = make_observation(observation, ObservationContext(*self.image_size, self.tree, lambda: self.target, detector,
+                                                                     truth=lambda: [Box(*lu.box) for lu in self.visible_lumens()]))
         self.observation_mode = observation
         self.observation_space = self._obs.space
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self._camera: TipCamera | None = None
+        self._lumen_oracle: LumenOracle | None = None
         self._act = {n: self.model.actuator(n).id for n in ("insert", "roll", *TENDONS)}
         self._ctrl_lo = self.model.actuator_ctrlrange[:, 0].copy()
         self._ctrl_hi = self.model.actuator_ctrlrange[:, 1].copy()
@@ -160,6 +165,15 @@ class BronchoscopyEnv(gym.Env):
             self._camera = TipCamera(self.model, self.layout.camera, list(self.layout.branch_geoms.values()), *self.image_size,
                                      breathing=self.breathing)
         return self._camera
+
+    def visible_lumens(self) -> list[Lumen]:
+        """Ground truth: the lumens the tip camera sees now, each with its branch and box
+        (:class:`envs.groundtruth.LumenOracle`, through the frames' lens distortion and mask): what
+        ``envs.record`` writes to ``lumens.json``, and module A under ``detector="truth"``."""
+        if self._lumen_oracle is None:
+            self._lumen_oracle = LumenOracle(self.model, self.anatomy, self.camera, self.layout.branch_geoms,
+                                             warp=self.appearance.warp)
+        return self._lumen_oracle.lumens(self.data)
 
     def scope_state(self) -> ScopeState:
         """Privileged scope state, read by name."""

@@ -15,6 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from localization.tree import AirwayTree
+from localization.types import Box
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class ObservationContext:
     tree: AirwayTree
     target: Callable[[], str]
     detector: str = "kmeans"  # module A of the topological observation's localizer, localization.detectors
+    truth: Callable[[], list[Box]] | None = None  # ground-truth lumen boxes of the frame, for detector "truth"
 
 
 class ImageObservation:
@@ -94,7 +96,8 @@ class StateObservation:
 
 
 class TopologicalObservation:
-    """What the BronchoTop localizer knows, and nothing from the simulator.
+    """What the BronchoTop localizer knows, and nothing from the simulator (except with ``detector="truth"``:
+    module A is then the simulator's ground-truth lumen boxes, to measure navigation with perfect detection).
 
     | key            | space                  | content                                                      |
     |----------------|------------------------|--------------------------------------------------------------|
@@ -129,19 +132,27 @@ class TopologicalObservation:
             }
         )
         self._localizer = None
+        self._truth = None  # the GroundTruthBoxes module A of detector "truth"
         self.estimate = None
 
     def reset(self) -> None:
         if self._localizer is None:
-            from localization.detectors import make_detector
+            from localization.detectors import GroundTruthBoxes, make_module_a
             from localization.pipeline import BronchoTop
 
-            self._localizer = BronchoTop(self.ctx.tree, detector=make_detector(self.ctx.detector))
+            detector = make_module_a(self.ctx.detector)
+            if isinstance(detector, GroundTruthBoxes):
+                if self.ctx.truth is None:
+                    raise ValueError('detector "truth" needs the ground-truth lumens (ObservationContext.truth)')
+                self._truth = detector
+            self._localizer = BronchoTop(self.ctx.tree, detector=detector)
         self._localizer.reset()
 
     def build(self, frame: np.ndarray | None, state: ScopeState) -> dict[str, object]:
         assert frame is not None and self._localizer is not None
         tree = self.ctx.tree
+        if self._truth is not None:
+            self._truth.show(self.ctx.truth())
         est = self._localizer.update(frame)
         self.estimate = est
         target = self.ctx.target()

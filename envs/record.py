@@ -139,14 +139,12 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
 
     from envs.anatomy.model import GEOMETRY_VERSION
     from envs.bronchoscopy_env import FRAME_RATE, BronchoscopyEnv
-    from envs.groundtruth import LumenOracle
 
     profile = None if spec.policy else spec.profile if isinstance(spec.profile, MotionProfile) else load_profile(spec.profile)
     env = BronchoscopyEnv(spec.target, anatomy=spec.anatomy, observation="topological" if spec.policy else "image",
                           image_size=image_size, appearance=spec.appearance, breathing=spec.breathing,
                           render_mode="rgb_array" if spec.policy else None)
     driver = _PolicyDriver(env, spec.policy, spec.seed) if spec.policy else _ProfileDriver(env, profile)
-    lumen_oracle = LumenOracle(env.model, env.anatomy, env.camera, env.layout.branch_geoms, warp=env.appearance.warp)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
@@ -160,7 +158,7 @@ def record_sequence(spec: SequenceSpec, out: Path, *, max_frames: int = 3000, im
             frame = driver.frame(obs)
             cv2.imwrite(str(tmp / "frames" / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
             labels.append((i, info["node"]))
-            lumens.append({"frame": i, "lumens": [lu.to_json() for lu in lumen_oracle.lumens(env.data)]})
+            lumens.append({"frame": i, "lumens": [lu.to_json() for lu in env.visible_lumens()]})
             if progress:
                 progress(i, info["node"])
             i += 1

@@ -24,7 +24,7 @@ from envs.anatomy.registry import anatomy_arg
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
 from envs.breathing import breathing_arg
 from envs.bronchoscopy_env import BronchoscopyEnv
-from localization.detectors import DETECTORS, make_detector
+from localization.detectors import MODULE_A, make_module_a
 
 if TYPE_CHECKING:
     from localization.tree import AirwayTree
@@ -68,9 +68,10 @@ def add_policy_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ppo", type=Path, default=DEFAULT_PPO, help=f"PPO policy file for --policy ppo, default {DEFAULT_PPO}")
     p.add_argument("--localize", action="store_true",
                    help="run the localizer with the oracle or random policy too (they ignore it), to measure its accuracy")
-    p.add_argument("--detector", default="kmeans", choices=DETECTORS,
+    p.add_argument("--detector", default="kmeans", choices=MODULE_A,
                    help="the localizer's lumen detector (module A): kmeans (default, the paper's), levelset "
-                        "(learned) or refit (K-means lumens, level-set boxes; both localization/level_sets.py)")
+                        "(learned), refit (K-means lumens, level-set boxes; both localization/level_sets.py), or "
+                        "truth (no detector: the simulator's ground-truth lumen boxes, navigation with perfect detection)")
 
 
 def episode_observation(policy: str, localize: bool) -> str:
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {name} must be >= {low}, got {value}", file=sys.stderr)
             return 2
     try:
-        make_detector(args.detector)  # the level-set weights are there and readable
+        make_module_a(args.detector)  # the level-set weights are there and readable
     except ValueError as exc:
         print(f"error: --detector {args.detector}: {exc}", file=sys.stderr)
         return 2

@@ -1,6 +1,7 @@
 """Module A's detectors by name, for the command lines: ``kmeans`` (the paper's), ``levelset`` (learned) and
-``refit`` (the paper's lumens, learned boxes); and, for replaying recorded sequences only, the ground truth
-in their place (:class:`GroundTruthBoxes`)."""
+``refit`` (the paper's lumens, learned boxes); and, where the ground truth is at hand (a recorded
+sequence's ``lumens.json``, or the simulator in a closed-loop episode), the ground truth in their place
+(``truth``, :class:`GroundTruthBoxes`)."""
 
 from __future__ import annotations
 
@@ -19,10 +20,9 @@ DETECTORS = ("kmeans", "levelset", "refit")
 :class:`~localization.level_sets.LevelSetDetector`; ``refit``: :class:`~localization.level_sets.RefitDetector`."""
 
 
-def check_detector(name: str) -> str:
-    """``name`` if it is one of :data:`DETECTORS`, else a one-line ValueError listing them (no weights are read)."""
-    if name not in DETECTORS:
-        raise ValueError(f"unknown detector {name!r}; valid: {', '.join(DETECTORS)}")
+def _check(name: str, valid: Sequence[str]) -> str:
+    if name not in valid:
+        raise ValueError(f"unknown detector {name!r}; valid: {', '.join(valid)}")
     return name
 
 
@@ -32,7 +32,7 @@ def make_detector(name: str, weights: str | Path | None = None) -> Detector:
     Raises ValueError, one line, for an unknown name, weights given to ``kmeans``, or a missing or
     unreadable weights file.
     """
-    if check_detector(name) == "kmeans":
+    if _check(name, DETECTORS) == "kmeans":
         if weights is not None:
             raise ValueError(_WEIGHTS_ONLY)
         return LumenDetector()
@@ -45,12 +45,15 @@ def make_detector(name: str, weights: str | Path | None = None) -> Detector:
 
 
 class GroundTruthBoxes:
-    """Module A replaced by the ground truth (``--detector truth`` of :mod:`localization.evaluate` and
-    :mod:`localization.tuning`): each call returns the boxes last given to :meth:`show`, the current
-    frame's ground-truth lumens, each its own tracking anchor.
+    """Module A replaced by the ground truth (``--detector truth`` of :mod:`localization.evaluate`,
+    :mod:`localization.tuning`, :mod:`envs.run` and :mod:`agents.evaluate`): each call returns the boxes
+    last given to :meth:`show`, the current frame's ground-truth lumens, each its own tracking anchor.
 
-    An analysis tool for recorded sequences only, not a detector: it reads the recording, not the image,
-    so it is not one of :data:`DETECTORS` (a closed-loop episode has no recording to read).
+    An analysis tool, not a detector: it never reads the image, so it is not one of :data:`DETECTORS`.
+    Whoever holds the ground truth shows it the boxes before each frame: the replaying commands from
+    ``lumens.json``, the environment from :meth:`envs.bronchoscopy_env.BronchoscopyEnv.visible_lumens`
+    (the same :class:`envs.groundtruth.LumenOracle` that writes ``lumens.json``), so that the localizer's
+    accuracy with perfect detection can be measured on recordings and in closed loop alike.
     """
 
     def __init__(self) -> None:
@@ -70,13 +73,19 @@ class GroundTruthBoxes:
         return list(self._boxes), list(self._boxes)
 
 
-REPLAY_DETECTORS = (*DETECTORS, "truth")
-"""The names :func:`make_replay_detector` takes: :data:`DETECTORS`, and ``truth`` for :class:`GroundTruthBoxes`."""
+MODULE_A = (*DETECTORS, "truth")
+"""The names :func:`make_module_a` takes: :data:`DETECTORS`, and ``truth`` for :class:`GroundTruthBoxes`."""
 
 
-def make_replay_detector(name: str, weights: str | Path | None = None) -> Detector:
-    """:func:`make_detector`'s detector, or for ``truth`` a :class:`GroundTruthBoxes` (commands that
-    replay recorded sequences); one-line ValueErrors as there, and for weights given to ``truth``."""
+def check_module_a(name: str) -> str:
+    """``name`` if it is one of :data:`MODULE_A`, else a one-line ValueError listing them (no weights are read)."""
+    return _check(name, MODULE_A)
+
+
+def make_module_a(name: str, weights: str | Path | None = None) -> Detector:
+    """:func:`make_detector`'s detector, or for ``truth`` a :class:`GroundTruthBoxes`; one-line
+    ValueErrors as there (an unknown name lists :data:`MODULE_A`), and for weights given to ``truth``."""
+    check_module_a(name)
     if name != "truth":
         return make_detector(name, weights)
     if weights is not None:

@@ -64,7 +64,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from localization.baselines import RULES, tracking_baseline
-from localization.detectors import REPLAY_DETECTORS, GroundTruthBoxes, check_truth, make_replay_detector
+from localization.detectors import MODULE_A, GroundTruthBoxes, check_truth, make_module_a
 from localization.pipeline import BronchoTop
 from localization.sequences import Recording, SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
@@ -437,7 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="method whose predictions --predictions writes (default: BT+D if run, else the first)")
     parser.add_argument("--siamese-weights", type=Path, metavar="PT", help="BT+D weights (default localization/weights/siamese.pt)")
     parser.add_argument("--cnn-weights", type=Path, metavar="PT", help="B4 weights (default localization/weights/cnn.pt)")
-    parser.add_argument("--detector", choices=REPLAY_DETECTORS, default="kmeans",
+    parser.add_argument("--detector", choices=MODULE_A, default="kmeans",
                         help="module A's detector for BT, BT+D, B1-B3 and the detection table: kmeans (default, the "
                         "paper's darkest K-means cluster), levelset (learned level-set components), refit (the "
                         "K-means lumens boxed by their best level-set component; both localization.level_sets), or "
@@ -464,7 +464,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise InputError(f"two sequences named {rec.name} ({names[rec.name]}, {rec.path}): output files would clash")
             names[rec.name] = rec.path
         try:
-            detector = make_replay_detector(args.detector, args.detector_weights)
+            detector = make_module_a(args.detector, args.detector_weights)
         except ValueError as exc:
             raise InputError(str(exc)) from None
         truth = detector if isinstance(detector, GroundTruthBoxes) else None

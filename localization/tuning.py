@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from localization.detection import LumenDetector
-from localization.detectors import REPLAY_DETECTORS, GroundTruthBoxes, check_truth, make_replay_detector
+from localization.detectors import MODULE_A, GroundTruthBoxes, check_truth, make_module_a
 from localization.evaluate import count_matches
 from localization.sequences import find_sequences, load_recording
 from localization.tree import AirwayTree
@@ -407,7 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--stage", choices=("detection", "localizer", "switch", "all"), default="all")
     parser.add_argument("--weights", type=Path, default=None,
                         help="siamese checkpoint for the switch stage (default localization/weights/siamese.pt)")
-    parser.add_argument("--detector", choices=REPLAY_DETECTORS, default="kmeans",
+    parser.add_argument("--detector", choices=MODULE_A, default="kmeans",
                         help="module A for the localizer and switch stages: kmeans (default), levelset, refit, or "
                         "truth (each frame's ground-truth boxes from lumens.json); the detection stage always "
                         "tunes the K-means detector and runs only with kmeans")
@@ -419,7 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.stage in ("detection", "all"):
                 raise ValueError(f"--detector {args.detector} is for --stage localizer or switch (the detection "
                                  "stage tunes the K-means detector)")
-            detector = make_replay_detector(args.detector)
+            detector = make_module_a(args.detector)
             if isinstance(detector, GroundTruthBoxes):
                 for seq in seqs:
                     check_truth(seq.name, seq.lumens, seq.indices)

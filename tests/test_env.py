@@ -240,6 +240,22 @@ def test_topological_observation_localizes_with_the_chosen_detector() -> None:
     assert replay("kmeans") != seen
 
 
+def test_truth_detector_tracks_the_lumens_the_camera_sees() -> None:
+    """``detector="truth"``: at every step the localizer's active tracks are that frame's ground-truth lumens
+    (``visible_lumens``, what ``envs.record`` writes), not boxes found in the image."""
+    env = BronchoscopyEnv("LB4+5", detector="truth")
+    env.reset(seed=0)
+    tracked = 0
+    for _ in range(60):
+        env.step(np.array([0.8, 0.0, 0.0, 0.0], dtype=np.float32))
+        truth = {tuple(lu.box) for lu in env.visible_lumens()}
+        active = {tuple(int(v) for v in t.box) for t in env.estimate.tracks if t.active}
+        assert active <= truth
+        tracked += len(active)
+    env.close()
+    assert tracked >= 50  # a lumen tracked on most steps (the first ones confirm it)
+
+
 def test_unknown_detector_lists_the_valid_ones() -> None:
-    with pytest.raises(ValueError, match="unknown detector 'otsu'; valid: kmeans, levelset, refit"):
+    with pytest.raises(ValueError, match="unknown detector 'otsu'; valid: kmeans, levelset, refit, truth"):
         BronchoscopyEnv("LB4+5", detector="otsu")

@@ -49,6 +49,18 @@ def test_scripted_run_scores_localization(tmp_path) -> None:
     assert len(imageio.mimread(video, memtest=False)) == data["steps"] + 1
 
 
+def test_truth_detector_run_says_so(tmp_path, capsys) -> None:
+    """``--detector truth``: the localizer tracks the simulator's ground-truth lumens, and the JSON says so."""
+    from envs.run import main
+
+    summary = tmp_path / "t.json"
+    code = main(["--target", "RMB", "--detector", "truth", "--max-steps", "10", "--json", str(summary),
+                 "--video", str(tmp_path / "t.mp4"), "--no-progress"])
+    data = json.loads(summary.read_text())
+    assert code in (0, 1) and data["detector"] == "truth"
+    assert len(data["estimated_nodes"]) == data["steps"] + 1 and data["localization_accuracy"] is not None
+
+
 def test_bad_target_exits_2_and_lists_valid_targets(tmp_path) -> None:
     out = _run("--target", "LB11", "--json", str(tmp_path / "x.json"))
     assert out.returncode == 2
