@@ -109,6 +109,26 @@ paper is vague, and why:
   won; 45 lost: the core took RMB's label 22 frames before the tip left the trachea, and the scope went
   on into TriRUL); replayed, the switch sequence of anatomy 25 (TriRUL) 71.9 -> 86.8 % (BT) and 88.8 %
   (BT+D), the test, training and other switch sequences unchanged.
+* **From RMB a lone lumen is BI** (:func:`way_on`, session 27). The right upper lobe leaves RMB at 60
+  degrees in the tree file (nearly at a right angle in patients; the view reaches about 42 degrees off its
+  axis at the sides, 52 at the corners), so its orifice shows at the side of the view if at all, and often not as a lumen:
+  the ground truth has no box for it inside RMB on most frames, nor does the level-set detector, and
+  K-means finds it on some anatomies only. Then the one lumen in view, unlabelled, was BI's far end; BI's
+  entry was never read, and when that lumen split into BI's orifices they took RMB's children's labels
+  (BI and TriRUL) or TriRUL's (RB1, RB3), and the estimate ran a level behind down the whole right lower
+  lobe (train02 with the level-set detector or the ground-truth boxes, 63 % BT+D; in closed loop the
+  level-set detector lost the right lungs of anatomies 51, 52 and 54 this way, the ground-truth boxes
+  those of 53, 57 and 60). So where a node's model children all leave at STEEP_CHILD_DEG or more but
+  one, a lone unlabelled lumen with no label held by any track is that one. Only RMB has such children in
+  this tree. Replayed, BT+D with K-means: switch02 76.7 -> 82.0 %, the other training and switch
+  sequences and the test average unchanged (95.03 %); BT (no module D) loses test04, the way to TriRUL,
+  93.3 -> 81.3 % (BI read 70 frames after RMB's entry, the scope still in RMB; module D holds that switch
+  back, so BT+D keeps 93.3); with the
+  level-set detector BT+D over the 17 training, switch and test sequences 86.1 -> 88.3 % (train02 63 -> 90),
+  with the ground-truth boxes 89.1 -> 90.6 %. Closed loop, scripted policy, seed 0, against the code
+  without it: K-means 51-60 135 -> 137 of 140 (SPL 0.88 -> 0.90; 53 to TriRUL and RB4+5 won, none lost),
+  101-110 139 -> 139; the level-set detector (``--detector levelset``) 51-60 118 -> 131 (SPL 0.81 -> 0.91;
+  13 won, none lost).
 
 Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
 51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
@@ -191,6 +211,10 @@ SIDE_OPENING_MIN_COS = math.cos(math.radians(SIDE_OPENING_MAX_ANGLE_DEG))
 
 # A lone new lumen at least this much inside a lost labelled track's last box is that lumen's core.
 HAND_OVER_INSIDE = 0.9
+
+# A model child leaving its parent at this angle or more (TriRUL at RMB, 60 deg; the next steepest, TriLUL,
+# 50) opens on the side of the view or out of it, so a lone lumen there is its sibling (see way_on).
+STEEP_CHILD_DEG = 55.0
 
 # Two labelled lumens must lie the way the tree file puts their labels, within this angle: the
 # recorded sequences' orifice pairs lie within 30 degrees of their nominal directions, and BT's accuracy
@@ -304,6 +328,9 @@ def associate(
     handed = _hand_over(tracks)
     if handed is not None:
         return handed
+    way_on = _lone_way_on(tracks, node, tree)
+    if way_on is not None:
+        return way_on
     if frame_size is not None:
         aside = {t.id for t in tracks if t.label is None and t.active and at_side_opening(t.box, node, tree, frame_size)}
         if aside:
@@ -333,6 +360,24 @@ def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
     if len(hosts) != 1:
         return None
     return {**{t.id: t.label for t in tracks}, hosts[0].id: None, lone.id: hosts[0].label}
+
+
+def way_on(tree: AirwayTree, node: str) -> str | None:
+    """The one model child of ``node`` that does not leave it steeply (STEEP_CHILD_DEG), where ``node`` has
+    steep ones too: BI at RMB, TriRUL leaving at 60 degrees. None elsewhere."""
+    children = tree.children(node)
+    shallow = [c for c in children if tree.branch(c).angle_deg.nominal < STEEP_CHILD_DEG]
+    return shallow[0] if len(children) >= 2 and len(shallow) == 1 else None
+
+
+def _lone_way_on(tracks: Sequence[Track], node: str, tree: AirwayTree) -> dict[int, str | None] | None:
+    """The labels when the one lumen in view is unlabelled, no track holds a label, and ``node`` has a
+    :func:`way_on`: that lumen is it. Else None."""
+    active = [t for t in tracks if t.active]
+    child = way_on(tree, node)
+    if child is None or len(active) != 1 or any(t.label is not None for t in tracks):
+        return None
+    return {**dict.fromkeys(t.id for t in tracks), active[0].id: child}
 
 
 def _label_layout(

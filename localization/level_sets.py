@@ -186,6 +186,13 @@ closed loop (``agents.evaluate --policy scripted --anatomies 51-60 --detector le
 0.81, as in session 18; ``benchmarks/results/navigation_scripted_anatomies_51-60_levelset.json``),
 K-means 48 of the same 51; the right lung lost on anatomies 51-53 (RMB itself on 52 and
 53): the gain in replay turns into a loss in closed loop.
+
+Module B's lone lumen at RMB (session 27, :func:`localization.association.way_on`): the right upper
+lobe's orifice, which this detector rarely boxes from RMB, is no longer needed to read BI's entry. In
+closed loop, 51-60, this detector then reaches 131 of 140 (SPL 0.91, localization 88.0 %; 13 won, none
+lost; ``benchmarks/results/navigation_scripted_anatomies_51-60_levelset.json``) against K-means' 137 (SPL
+0.90, 89.6 %). Replayed, BT+D on the 17 sequences 88.3 % (train02 63 -> 90 %), but on the test sequences
+test02 is still 64 % (the main carina, above) and test04 89 %: the forward-only average 87.0 %.
 """
 
 from __future__ import annotations

@@ -49,6 +49,17 @@ def test_a_lone_lumen_is_not_labelled(tree):
     assert associate(tracks, "TRA", tree) == {tracks[0].id: None}
 
 
+def test_a_lone_lumen_at_rmb_is_the_way_on_past_the_upper_lobe(tree):
+    """From RMB the right upper lobe leaves steeply (its orifice at the side of the view or out of it): one
+    lumen in view, none labelled, is BI. Not so where no child leaves steeply, nor beside a held label."""
+    tracks = tracks_at(128)
+    assert associate(tracks, "RMB", tree) == {tracks[0].id: "BI"}
+    for node in ("TRA", "LMB", "BI", "TriLUL"):
+        assert associate(tracks, node, tree) == {tracks[0].id: None}, node
+    lost = Track(id=1, box=box_at(230, 40), label="TriRUL", active=False, n_lost=2)
+    assert associate([*tracks, lost], "RMB", tree)[tracks[0].id] is None
+
+
 def test_a_lone_lumen_keeps_the_label_it_was_given(tree):
     tracks = tracks_at(128, labels=["RMB"])
     assert associate(tracks, "TRA", tree) == {tracks[0].id: "RMB"}
