@@ -128,7 +128,10 @@ paper is vague, and why:
   with the ground-truth boxes 89.1 -> 90.6 %. Closed loop, scripted policy, seed 0, against the code
   without it: K-means 51-60 135 -> 137 of 140 (SPL 0.88 -> 0.90; 53 to TriRUL and RB4+5 won, none lost),
   101-110 139 -> 139; the level-set detector (``--detector levelset``) 51-60 118 -> 131 (SPL 0.81 -> 0.91;
-  13 won, none lost).
+  13 won, none lost); PPO on 101-110 135 -> 134 (3 won, 4 lost). Its weakness: it trusts the estimate's
+  RMB. With the ground-truth boxes (``--detector truth``) the estimate often moves from TRA to RMB about 20
+  frames before the tip does (LMB's lumen leaves the view as the tip turns to RMB), RMB's own lumen is then named BI at once, and BI's entry is read as the tip
+  enters RMB, two levels ahead: 51-60 127 -> 117 (anatomies 51 and 54 to BI traced; 14 lost, 4 won).
 
 Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
 51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
