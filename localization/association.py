@@ -111,27 +111,27 @@ paper is vague, and why:
   (BT+D), the test, training and other switch sequences unchanged.
 * **From RMB a lone lumen is BI** (:func:`way_on`, session 27). The right upper lobe leaves RMB at 60
   degrees in the tree file (nearly at a right angle in patients; the view reaches about 42 degrees off its
-  axis at the sides, 52 at the corners), so its orifice shows at the side of the view if at all, and often not as a lumen:
-  the ground truth has no box for it inside RMB on most frames, nor does the level-set detector, and
-  K-means finds it on some anatomies only. Then the one lumen in view, unlabelled, was BI's far end; BI's
-  entry was never read, and when that lumen split into BI's orifices they took RMB's children's labels
-  (BI and TriRUL) or TriRUL's (RB1, RB3), and the estimate ran a level behind down the whole right lower
-  lobe (train02 with the level-set detector or the ground-truth boxes, 63 % BT+D; in closed loop the
-  level-set detector lost the right lungs of anatomies 51, 52 and 54 this way, the ground-truth boxes
-  those of 53, 57 and 60). So where a node's model children all leave at STEEP_CHILD_DEG or more but
-  one, a lone unlabelled lumen with no label held by any track is that one. Only RMB has such children in
-  this tree. Replayed, BT+D with K-means: switch02 76.7 -> 82.0 %, the other training and switch
-  sequences and the test average unchanged (95.03 %); BT (no module D) loses test04, the way to TriRUL,
-  93.3 -> 81.3 % (BI read 70 frames after RMB's entry, the scope still in RMB; module D holds that switch
-  back, so BT+D keeps 93.3); with the
-  level-set detector BT+D over the 17 training, switch and test sequences 86.1 -> 88.3 % (train02 63 -> 90),
-  with the ground-truth boxes 89.1 -> 90.6 %. Closed loop, scripted policy, seed 0, against the code
-  without it: K-means 51-60 135 -> 137 of 140 (SPL 0.88 -> 0.90; 53 to TriRUL and RB4+5 won, none lost),
-  101-110 139 -> 139; the level-set detector (``--detector levelset``) 51-60 118 -> 131 (SPL 0.81 -> 0.91;
-  13 won, none lost); PPO on 101-110 135 -> 134 (3 won, 4 lost). Its weakness: it trusts the estimate's
-  RMB. With the ground-truth boxes (``--detector truth``) the estimate often moves from TRA to RMB about 20
-  frames before the tip does (LMB's lumen leaves the view as the tip turns to RMB), RMB's own lumen is then named BI at once, and BI's entry is read as the tip
-  enters RMB, two levels ahead: 51-60 127 -> 117 (anatomies 51 and 54 to BI traced; 14 lost, 4 won).
+  axis at the sides, 52 at the corners), so its orifice shows at the side of the view if at all, and often
+  not as a lumen: the ground truth has no box for it inside RMB on most frames, nor does the level-set
+  detector, and K-means finds it on some anatomies only. Then the one lumen in view, unlabelled, was BI's
+  far end; BI's entry was never read, and when that lumen split into BI's orifices they took RMB's
+  children's labels (BI and TriRUL) or TriRUL's (RB1, RB3), and the estimate ran a level behind down the
+  whole right lower lobe (train02 with the level-set detector or the ground-truth boxes, 63 % BT+D; in
+  closed loop the level-set detector lost the right lungs of anatomies 51, 52 and 54 this way, the
+  ground-truth boxes those of 53, 57 and 60). So where a node's model children all leave at STEEP_CHILD_DEG
+  or more but one, a lone unlabelled lumen with no label held by any track is that one. Only RMB has such
+  children in this tree. Replayed, BT+D with K-means: switch02 76.7 -> 82.0 %, the other training and switch
+  sequences and the test average unchanged (95.03 %); BT (no module D) loses test04, the way to TriRUL, 93.3
+  -> 81.3 % (BI read 70 frames after RMB's entry, the scope still in RMB; module D holds that switch back,
+  so BT+D keeps 93.3); with the level-set detector BT+D over the 17 training, switch and test sequences 86.1
+  -> 88.3 % (train02 63 -> 90), with the ground-truth boxes 89.1 -> 90.6 %. Closed loop, scripted policy,
+  seed 0, against the code without it: K-means 51-60 135 -> 137 of 140 (SPL 0.88 -> 0.90; 53 to TriRUL and
+  RB4+5 won, none lost), 101-110 139 -> 139; the level-set detector (``--detector levelset``) 51-60 118 ->
+  131 (SPL 0.81 -> 0.91; 13 won, none lost); PPO on 101-110 135 -> 134 (3 won, 4 lost). Its weakness: it
+  trusts the estimate's RMB. With the ground-truth boxes (``--detector truth``) the estimate often moves
+  from TRA to RMB about 20 frames before the tip does (LMB's lumen leaves the view as the tip turns to RMB),
+  RMB's own lumen is then named BI at once, and BI's entry is read as the tip enters RMB, two levels ahead:
+  51-60 127 -> 117 (anatomies 51 and 54 to BI traced; 14 lost, 4 won).
 
 Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
 51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
