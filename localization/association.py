@@ -131,7 +131,9 @@ paper is vague, and why:
   trusts the estimate's RMB. With the ground-truth boxes (``--detector truth``) the estimate often moves
   from TRA to RMB about 20 frames before the tip does (LMB's lumen leaves the view as the tip turns to RMB),
   RMB's own lumen is then named BI at once, and BI's entry is read as the tip enters RMB, two levels ahead:
-  51-60 127 -> 117 (anatomies 51 and 54 to BI traced; 14 lost, 4 won).
+  51-60 127 -> 117 (anatomies 51 and 54 to BI traced; 14 lost, 4 won). Applied only after 30 frames at RMB
+  (measured, not kept): truth 126, but the level-set detector 120 (it needs BI named as soon as RMB is
+  entered), K-means 137.
 
 Tried and not kept (replayed on the recorded sequences, then in closed loop on the validation anatomies
 51-60, ``python -m agents.evaluate --policy scripted|ppo --anatomies 51-60``; closed loop decides):
