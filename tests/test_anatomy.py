@@ -123,6 +123,11 @@ def test_second_start_reads_the_cache(tmp_path, monkeypatch) -> None:
     assert time.perf_counter() - t0 < 5.0
     assert np.array_equal(a.surface.faces, b.surface.faces)
     assert np.array_equal(a.field.values, b.field.values)
+    # the first start gets what later starts read (the cache rounds the centerline), so a cold cache
+    # gives the same episodes as a warm one
+    assert all(np.array_equal(a.centerline.branches[n].points, b.centerline.branches[n].points)
+               and np.array_equal(a.centerline.branches[n].radius, b.centerline.branches[n].radius)
+               for n in a.centerline.branch_names)
     fresh = procedural_anatomy(0, use_cache=False)
     assert np.array_equal(fresh.surface.faces, a.surface.faces)
 

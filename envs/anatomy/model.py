@@ -175,4 +175,5 @@ def procedural_anatomy(seed: int, tree: AirwayTree | None = None, *, use_cache: 
     anatomy = assemble(f"seed{seed}", segment_field(segments), centerline, frozenset(n for n, s in segments.items() if s.rings))
     if use_cache:
         save_anatomy(anatomy, folder)
+        return read_anatomy(folder)  # what every later start reads (rounded), so cold and warm caches agree
     return anatomy
