@@ -367,6 +367,7 @@ def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
     return {**{t.id: t.label for t in tracks}, hosts[0].id: None, lone.id: hosts[0].label}
 
 
+@lru_cache(maxsize=None)
 def way_on(tree: AirwayTree, node: str) -> str | None:
     """The one model child of ``node`` that does not leave it steeply (STEEP_CHILD_DEG), where ``node`` has
     steep ones too: BI at RMB, TriRUL leaving at 60 degrees. None elsewhere."""
