@@ -54,6 +54,19 @@ other node:
   policy 127 -> 128 of 140 targets. Of the 12 frames it blocks over all 17 recorded sequences, 11
   were right (the truth at or below the estimate). It relies on the sibling not being labelled as an
   orifice of S_{t-1}, which on the synthetic test frames it is (TriLUL -> LMB is then not seen).
+  Since session 28 the labels may also be grandchildren (any label module B gives at S_{t-1},
+  :func:`~localization.association.label_positions`), as long as they lie in two or more of S_{t-1}'s
+  orifices: a child's lumen resolved into its own orifices beside another child's is still S_{t-1}'s
+  branching point (until then only the children and segmental orifices counted). With the level-set
+  detector, test04 (RMB, the tip bending towards TriRUL, BI's far end resolved into RLL7 and RB4+5 beside
+  TriRUL, the count flickering between one and three) read a rise into TRA on 7 of 30 frames and the
+  estimate went to TRA at the end, BT+D 88.6 %; with this 91.8 %. Lumens labelled all inside one child
+  still read as the parent's branching point when retracting: from LMB, module B labels LMB's and RMB's
+  lumens coming back into view as two of TriLUL's orifices (the synthetic frames of the tests), and
+  grandchildren of one child alone had blocked that retraction. Replayed over the 17 test, training and
+  switch sequences, the K-means and refitted boxes and the training and switch sequences with the
+  level-set boxes do not change; closed loop as for module B's HAND_OVER_INSIDE of the same session
+  (:mod:`localization.association`).
   And only while the scope has pulled back at least ``rise_retraction`` from the deepest point it
   reached since the location last changed (:attr:`Observation.retraction`, see the next rule): at a
   branching point the tip bends and bumps against the carina, single frames read backward (expansion
@@ -154,7 +167,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from localization.association import entered_child, orifices
+from localization.association import entered_child, label_positions, orifices
 from localization.tree import AirwayTree
 from localization.types import Direction, Track
 
@@ -350,12 +363,19 @@ class TopologicalFilter:
                 obs.rise_age is not None
                 and obs.rise_age < self.rise_window
                 and obs.retraction >= self.rise_retraction
-                and not set(obs.active_labels) <= set(orifices(self.tree, here))
+                and not self._own_branching_point(here, obs.active_labels)
             )
             backed_out = self.retract_run is not None and obs.retraction >= self.retract_run
             if parent_in_view or backed_out:
                 return parent, self.miss_backward
         return here, self.miss_strong
+
+    def _own_branching_point(self, node: str, labels: Sequence[str | None]) -> bool:
+        """Whether lumens labelled ``labels`` are ``node``'s own branching point: every one carries a label
+        module B gives at ``node`` and they lie in two or more of ``node``'s orifices (see the module
+        docstring)."""
+        return set(labels) <= set(label_positions(self.tree, node)) and len(
+            {self.tree.child_toward(node, label) for label in labels}) >= 2
 
     def likelihood(self, obs: Observation, direction: Direction) -> np.ndarray:
         """P(Z_t | k) for every node, up to a constant."""

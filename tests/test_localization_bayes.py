@@ -191,12 +191,28 @@ def test_a_rise_without_a_sustained_retraction_is_not_the_parent(tree):
     assert "TRA" in [step(f, obs(["LB3", "LB1+2", None], rise_age=k, retraction=0.05), BWD) for k in range(10)]
 
 
-def test_two_of_the_nodes_own_orifices_while_backward_are_not_a_retraction(tree):
-    # Bending towards a side-wall orifice pulls the tip back: a second own orifice coming into view.
+@pytest.mark.parametrize(("node", "labels"), [
+    ("LMB", ["TriLUL", "LLB6"]),
+    # BI's far end resolved into its own orifices while the tip bends towards TriRUL (test04, level-set boxes)
+    ("RMB", ["TriRUL", "RLL7", "RB4+5"]),
+])
+def test_the_nodes_own_orifices_while_backward_are_not_a_retraction(tree, node, labels):
+    # Bending towards a side-wall orifice pulls the tip back: another own orifice coming into view.
+    f = TopologicalFilter(tree)
+    f.reset(node)
+    for k in range(10):
+        assert step(f, obs(labels, rise_age=k, retraction=0.2), BWD) == node
+    # With an unlabelled lumen among them (the parent's other child, say) it is a retraction.
+    f.reset(node)
+    assert str(tree.parent(node)) in [step(f, obs([*labels[:2], None], rise_age=k, retraction=0.2), BWD)
+                                      for k in range(10)]
+
+
+def test_one_childs_orifices_alone_while_backward_are_a_retraction(tree):
+    # From LMB module B labels the trachea's two lumens, coming back into view, as two of TriLUL's orifices.
     f = TopologicalFilter(tree)
     f.reset("LMB")
-    for k in range(10):
-        assert step(f, obs(["TriLUL", "LLB6"], rise_age=k), BWD) == "LMB"
+    assert "TRA" in [step(f, obs(["LB1+2", "LB4+5"], rise_age=k, retraction=0.2), BWD) for k in range(10)]
 
 
 def test_one_to_two_lumens_while_advancing_is_a_branching_point_not_a_retraction(tree):
