@@ -206,9 +206,10 @@ them. With this detector, replayed, BT / BT+D on the test sequences are then 90.
 95.3 %, forward-backward 91.8 %; test02 64 -> 94 %, test04 89 -> 92 %): with it BronchoTop meets every
 accuracy target of the recorded benchmark as well as the detection one. It is still not the default
 because it navigates worse: on 51-60 131 of 140 targets against K-means' 137, and on the evaluation
-anatomies 101-110 (``python -m agents.evaluate --policy scripted --detector levelset``, stopped after 41
-episodes) 32 of 41 against 41 (LB1+2 on 101 and 102 ending in LB4+5, the right lung of 102 and 103),
-the PPO policy 35 of 40 against 38 (``benchmarks/results/navigation_{scripted,ppo}_levelset.json``).
+anatomies 101-110 (``python -m agents.evaluate --policy scripted --detector levelset``) 129 of 140 (SPL
+0.89, localization 85.9 %) against 139 (LB1+2 on 101 and 102 ending in LB4+5, the right lungs of 102 and
+103, 104 LB9+10; 105 LB4+5 won), the PPO policy 35 of the first 40 against 38
+(``benchmarks/results/navigation_{scripted,ppo}_levelset.json``, the PPO run incomplete).
 Two mechanisms traced (``python -m envs.run --trace``): on 59 (all five targets beyond BI lost, ending in
 TriRUL) the level sets box RMB's lumen as its dark core and, apart,
 the shaded wall beside it (both score near 1), the two are tracked as two lumens at the main carina and
