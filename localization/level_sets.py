@@ -208,8 +208,8 @@ accuracy target of the recorded benchmark as well as the detection one. It is st
 because it navigates worse: on 51-60 131 of 140 targets against K-means' 137, and on the evaluation
 anatomies 101-110 (``python -m agents.evaluate --policy scripted --detector levelset``) 129 of 140 (SPL
 0.89, localization 85.9 %) against 139 (LB1+2 on 101 and 102 ending in LB4+5, the right lungs of 102 and
-103, 104 LB9+10; 105 LB4+5 won), the PPO policy 35 of the first 40 against 38
-(``benchmarks/results/navigation_{scripted,ppo}_levelset.json``, the PPO run incomplete).
+103, 104 LB9+10; 105 LB4+5 won), the PPO policy 125 of 140 (SPL 0.81) against 134 (0.83)
+(``benchmarks/results/navigation_{scripted,ppo}_levelset.json``; the PPO run completed in session 29).
 Two mechanisms traced (``python -m envs.run --trace``): on 59 (all five targets beyond BI lost, ending in
 TriRUL) the level sets box RMB's lumen as its dark core and, apart,
 the shaded wall beside it (both score near 1), the two are tracked as two lumens at the main carina and
@@ -236,6 +236,29 @@ ground-truth lumen beside a K-means lumen whose best-scoring nested candidate is
 whose refitted box matches no true box, 79 took a larger candidate, median 4 times the true box's area:
 the dark region around it); capping a refitted box at 1.5-8 times its K-means box's area loses on the
 training sequences (88.1 / 92.6 % at 8, 86.9 / 91.4 % at 1.5), so it was not tried on test.
+
+Session 29, tried and not kept (scratch; shipped weights and threshold unless said). Why this detector loses
+anatomy 59 in closed loop: close to RMB the best-scoring candidate flips between the lumen's dark core (level
+5-6 of 16) and the whole dark region around it (level 12-13), both at log-odds 13-15, within one of each other;
+when the core wins, a piece of the region's shaded rim beside it (log-odds about 2, p 0.9) nests with the region
+but not with the core, so it is kept too, the RMB track follows it (IoU 0.40 with the region's box against the
+core's 0.32) and the core, as a new lumen, takes LMB's free label. Suppressing a candidate by every
+higher-scoring candidate it nests with, kept or not (YOLACT's "Fast NMS"), drops such pieces: detection 92.8 /
+93.9 % on the training and switch sequences (every second frame; 90.0 / 94.1 % with this selection), 92.6 / 89.5
+% on the test sequences (90.3 / 90.1 %), BT+D there 93.8 % as now, and with the scripted policy on 51-60 133 of
+140 targets (59's five and two others won, five others lost; 131 now). It misses the recall target, because at a
+branching point a true lumen inside a higher-scoring region that another lumen suppressed goes too; with the
+threshold chosen the way ``train_detector`` chooses it (held-out sequences, the grid extended down to 0.05,
+scorer retrained: 0.10) it reached 90.7 / 89.96 %. Suppressing only by a candidate whose log-odds exceed the
+candidate's own by at least m keeps recall (test 91.8 / 90.0 % at m = 2, 90.7 / 90.1 % at m = 6) but navigates
+worse: 94 of the first 106 targets on 51-60 at m = 2, and at m = 6 43 of the first 48 on 51-60 and 17 of the
+first 27 on 101-110 (anatomies 101 and 102 lost five each; stopped). For the refit boxes: the kept candidates
+apart from every K-means lumen added at the score floor that gives the best F1 on the training and switch
+sequences (0.5), test 90.5 / 89.98 %; apart from the refitted boxes instead, 89.2 / 90.4 % at 0.5 and 89.7 /
+90.06 % at 0.7 (precision under 90 %); a K-means lumen split into the two or more kept candidates that nest only
+with it, at floors 0.5-0.98, at most +0.5 recall on training at a precision loss; candidates and scorer on the
+full 256 px frame (``train_detector --work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not
+tried on test.
 """
 
 from __future__ import annotations
