@@ -246,19 +246,20 @@ core's 0.32) and the core, as a new lumen, takes LMB's free label. Suppressing a
 higher-scoring candidate it nests with, kept or not (YOLACT's "Fast NMS"), drops such pieces: detection 92.8 /
 93.9 % on the training and switch sequences (every second frame; 90.0 / 94.1 % with this selection), 92.6 / 89.5
 % on the test sequences (90.3 / 90.1 %), BT+D there 93.8 % as now, and with the scripted policy on 51-60 133 of
-140 targets (59's five and two others won, five others lost; 131 now). It misses the recall target, because at a
-branching point a true lumen inside a higher-scoring region that another lumen suppressed goes too; with the
-threshold chosen the way ``train_detector`` chooses it (held-out sequences, the grid extended down to 0.05,
-scorer retrained: 0.10) it reached 90.7 / 89.96 %. Suppressing only by a candidate whose log-odds exceed the
-candidate's own by at least m keeps recall (test 91.8 / 90.0 % at m = 2, 90.7 / 90.1 % at m = 6) but navigates
-worse: 94 of the first 106 targets on 51-60 at m = 2, and at m = 6 43 of the first 48 on 51-60 and 17 of the
-first 27 on 101-110 (anatomies 101 and 102 lost five each; stopped). For the refit boxes: the kept candidates
-apart from every K-means lumen added at the score floor that gives the best F1 on the training and switch
-sequences (0.5), test 90.5 / 89.98 %; apart from the refitted boxes instead, 89.2 / 90.4 % at 0.5 and 89.7 /
-90.06 % at 0.7 (precision under 90 %); a K-means lumen split into the two or more kept candidates that nest only
-with it, at floors 0.5-0.98, at most +0.5 recall on training at a precision loss; candidates and scorer on the
-full 256 px frame (``train_detector --work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not
-tried on test.
+140 targets (59's five and two others won, five others lost; 131 now), but on 101-110 it lost six of anatomy
+101's seven right-lung targets (RMB and everything beyond it but TriRUL) in the first 19 episodes (this
+selection loses none of them; stopped). It also misses the recall target, because at a branching point a true
+lumen inside a higher-scoring region that another lumen suppressed goes too; with the threshold chosen the way
+``train_detector`` chooses it (held-out sequences, the grid extended down to 0.05, scorer retrained: 0.10) it
+reached 90.7 / 89.96 %. Suppressing only by a candidate whose log-odds exceed the candidate's own by at least m
+keeps recall (test 91.8 / 90.0 % at m = 2, 90.7 / 90.1 % at m = 6) but navigates worse: 94 of the first 106
+targets on 51-60 at m = 2, and at m = 6 43 of the first 48 on 51-60 and 17 of the first 27 on 101-110 (anatomies
+101 and 102 lost five each; stopped). For the refit boxes: the kept candidates apart from every K-means lumen
+added at the score floor that gives the best F1 on the training and switch sequences (0.5), test 90.5 / 89.98 %;
+apart from the refitted boxes instead, 89.2 / 90.4 % at 0.5 and 89.7 / 90.06 % at 0.7 (precision under 90 %); a
+K-means lumen split into the two or more kept candidates that nest only with it, at floors 0.5-0.98, at most
++0.5 recall on training at a precision loss; candidates and scorer on the full 256 px frame (``train_detector
+--work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not tried on test.
 """
 
 from __future__ import annotations
