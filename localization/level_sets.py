@@ -211,10 +211,10 @@ anatomies 101-110 (``python -m agents.evaluate --policy scripted --detector leve
 103, 104 LB9+10; 105 LB4+5 won), the PPO policy 125 of 140 (SPL 0.81) against 134 (0.83)
 (``benchmarks/results/navigation_{scripted,ppo}_levelset.json``; the PPO run completed in session 29).
 Two mechanisms traced (``python -m envs.run --trace``): on 59 (all five targets beyond BI lost, ending in
-TriRUL) the level sets box RMB's lumen as its dark core and, apart,
-the shaded wall beside it (both score near 1), the two are tracked as two lumens at the main carina and
-the new one takes LMB's free label, so the entry into RMB is never read; on 101 to LB1+2, at TriLUL's
-branching point four or five lumens are in view and the central one, LB4+5's way on, is labelled LB2.
+TriRUL) the level sets box RMB's lumen as its dark core and, apart, a piece of the shaded rim beside it,
+and the entry into RMB is never read (traced in detail in the session-29 paragraph below); on 101 to LB1+2,
+at TriLUL's branching point four or five lumens are in view and the central one, LB4+5's way on, is labelled
+LB2.
 
 The refitted boxes (:class:`RefitDetector`) with the current localizer (sessions 26-28) navigate as
 well as K-means: scripted policy, seed 0, 136 of 140 targets on 51-60 (SPL 0.90, localization 88.2 %;
@@ -257,9 +257,9 @@ targets on 51-60 at m = 2, and at m = 6 43 of the first 48 on 51-60 and 17 of th
 101 and 102 lost five each; stopped). For the refit boxes: the kept candidates apart from every K-means lumen
 added at the score floor that gives the best F1 on the training and switch sequences (0.5), test 90.5 / 89.98 %;
 apart from the refitted boxes instead, 89.2 / 90.4 % at 0.5 and 89.7 / 90.06 % at 0.7 (precision under 90 %); a
-K-means lumen split into the two or more kept candidates that nest only with it, at floors 0.5-0.98, at most
-+0.5 recall on training at a precision loss; candidates and scorer on the full 256 px frame (``train_detector
---work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not tried on test.
+K-means lumen split into the two or more kept candidates that nest only with it, at floors 0.5-0.98, at most 0.5
+points more recall on training at a precision loss; candidates and scorer on the full 256 px frame
+(``train_detector --work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not tried on test.
 """
 
 from __future__ import annotations
