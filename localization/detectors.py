@@ -1,7 +1,7 @@
 """Module A's detectors by name, for the command lines: ``kmeans`` (the paper's), ``levelset`` (learned) and
-``refit`` (the paper's lumens, learned boxes); and, where the ground truth is at hand (a recorded
-sequence's ``lumens.json``, or the simulator in a closed-loop episode), the ground truth in their place
-(``truth``, :class:`GroundTruthBoxes`)."""
+``refit`` (the paper's lumens with learned boxes, and the learned detector's lumens that K-means misses);
+and, where the ground truth is at hand (a recorded sequence's ``lumens.json``, or the simulator in a
+closed-loop episode), the ground truth in their place (``truth``, :class:`GroundTruthBoxes`)."""
 
 from __future__ import annotations
 

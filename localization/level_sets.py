@@ -8,9 +8,9 @@ are very nearly a level set of the image. This detector keeps every level: it th
 K-means cluster (K = 5, as the paper), takes the connected components of each level set as candidates
 (they nest: a component at one level lies inside one at the next), describes each by scale-free numbers
 (:data:`FEATURES`: size, fill, elongation, its level against the frame's mean, median, darkest
-percentile and K-means levels, how many components its level set has), and scores it with a two-layer
-perceptron trained to predict whether a candidate matches a ground-truth lumen at IoU > 0.3
-(``python -m localization.train_detector``). Candidates are then taken best first, each unless it is
+percentile and K-means levels, how many components its level set has), and scores it with five two-layer
+perceptrons (their mean logit; one until session 30) trained to predict whether a candidate matches a
+ground-truth lumen at IoU > 0.3 (``python -m localization.train_detector``). Candidates are then taken best first, each unless it is
 mostly inside or around one already taken (intersection over the smaller box above ``nest``), while
 the score is at least the weights' threshold.
 
@@ -29,8 +29,9 @@ Choices, and why:
 * **Greedy selection by score** with nesting suppression, rather than a global choice over the
   component tree: a lumen's component at the best level scores highest, and its nested versions at
   other levels are suppressed by it; ``nest = 0.5`` and 0.3 gave the same figures.
-* **A numpy perceptron at run time**: 14 inputs, two hidden layers of 32, a few kB of weights in an
-  ``.npz``; torch is needed only to train it.
+* **A numpy perceptron at run time**: 14 inputs, two hidden layers of 32 per member, five members stored
+  as one perceptron with block-diagonal weights (120 kB in an ``.npz``; about 0.1 ms a frame more than one
+  member); torch is needed only to train it.
 
 Frames larger than ``work_size`` are downscaled first, as in :class:`LumenDetector`; the image mask of
 real frames is :func:`~localization.detection.field_of_view`.
@@ -216,8 +217,8 @@ and the entry into RMB is never read (traced in detail in the session-29 paragra
 at TriLUL's branching point four or five lumens are in view and the central one, LB4+5's way on, is labelled
 LB2.
 
-The refitted boxes (:class:`RefitDetector`) with the current localizer (sessions 26-28) navigate as
-well as K-means: scripted policy, seed 0, 136 of 140 targets on 51-60 (SPL 0.90, localization 88.2 %;
+The refitted boxes (:class:`RefitDetector`, with session 29's single-perceptron scorer and no added
+lumens) with the current localizer (sessions 26-28) navigate as well as K-means: scripted policy, seed 0, 136 of 140 targets on 51-60 (SPL 0.90, localization 88.2 %;
 K-means 137, 0.90, 89.6 %) and 139 of 140 on 101-110 (SPL 0.92, 89.7 %; K-means 139, 0.92, 90.1 %)
 (``benchmarks/results/navigation_scripted_anatomies_51-60_refit.json``, ``navigation_scripted_refit.json``),
 and the shipped PPO policy (trained on K-means observations) 134 of 140 on 101-110, SPL 0.84 (K-means
@@ -260,6 +261,36 @@ apart from the refitted boxes instead, 89.2 / 90.4 % at 0.5 and 89.7 / 90.06 % a
 K-means lumen split into the two or more kept candidates that nest only with it, at floors 0.5-0.98, at most 0.5
 points more recall on training at a precision loss; candidates and scorer on the full 256 px frame
 (``train_detector --work-size 256``) 87.9 / 92.5 % on training against 88.2 / 92.7 %, not tried on test.
+
+Session 30: the scorer is five perceptrons (torch seeds 0-4, ``train_detector --members 5``), and
+:class:`RefitDetector` adds lumens of its own. One perceptron's boxes moved with its seed alone by more
+than the margins in question (test sequences, scratch, each seed with its own held-out threshold: this
+detector 89.2-92.6 / 88.0-90.6 %, the refitted boxes 90.4-91.2 / 89.1-89.8 %); their mean logit, with its
+threshold chosen as before (0.20), gives this detector **90.4 / 90.7 %** on the test sequences (``python
+-m localization.evaluate --data data/sim/test --detector levelset``; session 29's weights 90.3 / 90.2 %)
+and, replayed, BT / BT+D 91.8 / **94.6 %** (forward-only 95.7, forward-backward 93.2 %; 90.2 / 93.8 %
+before). The refitted boxes alone gain little (91.2 / 89.8 % against 91.0 / 89.7, every test frame,
+scratch): the lumens, their number, are K-means', and a quarter of the misses are lumens K-means does not
+find. So the candidates this detector would keep at a score of at least 0.5 that lie apart from every
+K-means box (at most 0.1 of the smaller box shared) are added, each its own tracking anchor: the floor
+with the best F1 on the training and switch sequences (every second frame, floors 0.2-0.9, flat from
+0.35 to 0.7: 87.98 / 93.76 %, the refitted boxes alone 88.2 / 92.7 %). On the test sequences
+(``--detector refit``, all 5010 frames): **90.7 / 90.2 %**, the first configuration of the paper's lumens
+to meet the detection target, and replayed BT / BT+D 93.3 / **94.7 %** (forward-only 95.4, forward-backward
+93.8 %; B1-B4 85.5, 61.6, 80.3, 78.8 %), every issue-3 target, all constants chosen on training
+sequences. (The test sequences recorded on this machine hold 7442 true boxes, the committed K-means
+result's recording 7440; see the README.) In closed loop it loses (``python -m agents.evaluate --policy scripted --detector refit``, seed 0): on
+the validation anatomies 51-60 125 of 140 targets (SPL 0.83, localization 83.5 %) against 136 with session
+29's scorer and K-means' 137 (anatomies 51 and 58 lose every target beyond BI, 56 LB4+5; 57 LB4+5 won),
+on 101-110 136 of 140 (SPL 0.93, 90.4 %) against 139 (102 and 108 LB4+5, 110 LB1+2 and LB4+5; 106
+RB9+10 won) (``benchmarks/results/navigation_scripted_anatomies_51-60_refit.json``,
+``navigation_scripted_refit.json``; the PPO file ``navigation_ppo_refit.json`` is session 29's scorer's).
+Traced (anatomy 51 to BI, ``python -m envs.run --trace``; the same with the new scorer and no added
+lumens, so the scorer's boxes, not the added lumens, start it): the RMB lumen's box shrinks to about half
+its area while the tip is still in the trachea, the estimate moves to RMB 18 frames early and module B
+names the lone lumen BI (:func:`localization.association.way_on`), so BI's entry is read 3 frames after
+the tip enters RMB, the way the ground-truth boxes fail (README); with session 29's weights RMB is read
+12 frames early too, but module D holds BI's entry back and the episode reaches BI in 334 steps.
 """
 
 from __future__ import annotations
@@ -275,6 +306,7 @@ from localization.types import Box
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "lumen_scorer.npz"
 FORMAT = "bronchotop-lumen-scorer-v1"
+EXTRA_FLOOR = 0.5  # RefitDetector: the score a lumen found by the level sets alone needs (session 30)
 FEATURES = (
     "log_area_fraction", "fill", "log_aspect", "level_over_mean", "level_over_kmeans_upper0",
     "level_over_median", "level_above_p1", "touches_border", "centre_distance", "log1p_components_at_level",
@@ -482,44 +514,58 @@ class RefitDetector:
     K-means detector (:class:`~localization.detection.LumenDetector`) is boxed by the best-scoring
     level-set candidate that nests with it and with no other K-means lumen (their intersection above
     ``refit`` of the smaller box); a lumen with none keeps its K-means box. Each K-means box is the
-    tracking anchor of its refitted box (:meth:`detect_anchored`). Not BronchoTop's default: closer to
-    the ground-truth boxes, and with the current localizer as good as K-means in closed loop, but its
-    recall (89.7 %) still misses the detection target and it runs both detectors (module docstring).
+    tracking anchor of its refitted box (:meth:`detect_anchored`). Then the lumens the level sets find
+    where K-means found none are added, each its own anchor: the candidates :class:`LevelSetDetector`
+    would keep at a score of at least ``extra`` (None: none added) that share at most ``apart`` of the
+    smaller box with every K-means box. Not BronchoTop's default: its boxes meet the detection target
+    (90.7 / 90.2 %) but it navigates worse than K-means (module docstring, session 30).
 
     ``scorer`` as for :class:`LevelSetDetector`; ``kmeans`` defaults to the paper's detector as
     BronchoTop uses it.
     """
 
     def __init__(self, scorer: LumenScorer | str | Path | None = None, *, refit: float = 0.6,
+                 extra: float | None = EXTRA_FLOOR, apart: float = 0.1, nest: float = 0.5,
                  kmeans: LumenDetector | None = None) -> None:
-        if not 0.0 < refit <= 1.0:
-            raise ValueError(f"refit must be in (0, 1], got {refit}")
+        for name, value in (("refit", refit), ("apart", apart), ("nest", nest)):
+            if not 0.0 < value <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {value}")
+        if extra is not None and not 0.0 <= extra <= 1.0:
+            raise ValueError(f"extra must be in [0, 1] or None, got {extra}")
         self.scorer = LumenScorer.of(scorer)
         self.options = dict(self.scorer.options)
-        self.refit = refit
+        self.refit, self.extra, self.apart, self.nest = refit, extra, apart, nest
         self.kmeans = kmeans if kmeans is not None else LumenDetector()
 
     def __call__(self, frame: np.ndarray) -> list[Box]:
-        """Lumen boxes of an RGB uint8 frame, in its pixels, in the K-means detector's order."""
+        """Lumen boxes of an RGB uint8 frame, in its pixels: the K-means lumens in that detector's
+        order (decreasing area), then the added ones (decreasing area)."""
         return self.detect_gray(to_gray(frame))
 
     def detect_gray(self, gray: np.ndarray) -> list[Box]:
-        """Lumen boxes of a uint8 grayscale image, in the K-means detector's order (decreasing area)."""
+        """Lumen boxes of a uint8 grayscale image, ordered as by :meth:`__call__`."""
         return self.detect_anchored(gray)[0]
 
     def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
-        """The refitted boxes and, one per box, the K-means box it refits (its tracking anchor)."""
+        """The boxes and, one per box, its tracking anchor: for a K-means lumen the K-means box it
+        refits, for an added lumen its own box."""
         anchors = self.kmeans.detect_gray(gray)
-        if not anchors:
-            return [], []
         cand = candidates(gray, **self.options)
         if not len(cand.boxes):
-            return anchors, anchors
+            return anchors, list(anchors)
         sx, sy = cand.scale
         c = cand.boxes.astype(np.float64) * np.array([sx, sy, sx, sy])
-        nested = nests(c, np.asarray(anchors, np.float64), self.refit)
-        own = nested & (nested.sum(axis=1, keepdims=True) == 1)
-        scores = np.where(own, self.scorer(cand.features)[:, None], -np.inf)
-        best = scores.argmax(axis=0)
-        boxes = [Box(*map(float, c[best[j]])) if own[best[j], j] else a for j, a in enumerate(anchors)]
-        return boxes, anchors
+        scores = self.scorer(cand.features)
+        boxes = list(anchors)
+        if anchors:
+            k = np.asarray(anchors, np.float64)
+            nested = nests(c, k, self.refit)
+            own = nested & (nested.sum(axis=1, keepdims=True) == 1)
+            best = np.where(own, scores[:, None], -np.inf).argmax(axis=0)
+            boxes = [Box(*map(float, c[best[j]])) if own[best[j], j] else a for j, a in enumerate(anchors)]
+        if self.extra is None:
+            return boxes, list(anchors)
+        kept = select(c, scores, max(self.extra, self.scorer.threshold), self.nest)
+        added = [c[i] for i in kept if not anchors or not nests(c[i:i + 1], k, self.apart).any()]
+        added = [Box(*map(float, b)) for b in sorted(added, key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))]
+        return boxes + added, list(anchors) + added

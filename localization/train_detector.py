@@ -1,11 +1,15 @@
 """Train the lumen scorer of the learned module-A detector (:mod:`localization.level_sets`).
 
-    python -m localization.train_detector [--data DIR ...] [--out PATH] [--every N] [--seed S]
+    python -m localization.train_detector [--data DIR ...] [--out PATH] [--every N] [--seed S] [--members M]
 
 Every ``--every``-th annotated frame of the training sequences (``lumens.json``; test sequences are
 refused) gives the level-set candidates of :func:`~localization.level_sets.candidates`, each labelled 1
-when it matches a ground-truth lumen box at IoU > 0.3 (the pipeline's own overlap), else 0. A
-perceptron (two hidden layers of 32, ReLU) is fitted by full-batch Adam on the binary cross-entropy.
+when it matches a ground-truth lumen box at IoU > 0.3 (the pipeline's own overlap), else 0.
+``--members`` perceptrons (two hidden layers of 32, ReLU; torch seeds ``--seed`` onwards) are fitted by
+full-batch Adam on the binary cross-entropy, and the scorer is their mean logit. Why an ensemble: one
+perceptron's boxes moved by up to a point of precision or recall with the seed alone (session 30,
+test sequences, seeds 0-4: level sets 89.2-92.6 / 88.0-90.6 %); the five averaged give 90.4 / 90.7 %
+(see :mod:`localization.level_sets`), for about 0.1 ms a frame more.
 
 The score threshold is chosen on held-out sequences: the scorer is first fitted without every fourth
 sequence, and the threshold is the one (0.20 to 0.70 in steps of 0.05) that maximises min(precision,
@@ -81,26 +85,43 @@ def collect(paths: Sequence[str | Path], every: int, options: Mapping[str, float
 
 
 def fit(frames: Sequence[FrameCandidates], *, hidden: int = 32, epochs: int = 400, seed: int = 0,
-        threshold: float = 0.5) -> LumenScorer:
-    """The scorer fitted on the candidates of ``frames``."""
+        members: int = 1, threshold: float = 0.5) -> LumenScorer:
+    """The scorer fitted on the candidates of ``frames``: the mean logit of ``members`` perceptrons
+    (torch seeds ``seed``, ``seed + 1``, ...), stored as one perceptron ``members`` times as wide with
+    block-diagonal weights, so that :class:`LumenScorer` runs it unchanged."""
     import torch
 
-    torch.manual_seed(seed)
     x = torch.tensor(np.concatenate([f.features for f in frames]))
     y = torch.tensor(np.concatenate([f.labels for f in frames]))
     mean, std = x.mean(0), x.std(0) + 1e-6
     xn = (x - mean) / std
-    net = torch.nn.Sequential(torch.nn.Linear(len(FEATURES), hidden), torch.nn.ReLU(),
-                              torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 1))
-    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-    for _ in range(epochs):
-        opt.zero_grad()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(net(xn).squeeze(1), y)
-        loss.backward()
-        opt.step()
-    linear = [m for m in net if isinstance(m, torch.nn.Linear)]
-    layers = tuple((m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linear)
-    return LumenScorer(mean.numpy(), std.numpy(), layers, threshold)
+    nets = []
+    for member in range(members):
+        torch.manual_seed(seed + member)
+        net = torch.nn.Sequential(torch.nn.Linear(len(FEATURES), hidden), torch.nn.ReLU(),
+                                  torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 1))
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        for _ in range(epochs):
+            opt.zero_grad()
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(xn).squeeze(1), y)
+            loss.backward()
+            opt.step()
+        nets.append([(m.weight.detach().numpy().T, m.bias.detach().numpy()) for m in net
+                     if isinstance(m, torch.nn.Linear)])
+    layers = []
+    for i in range(len(nets[0])):
+        weights, biases = [n[i][0] for n in nets], [n[i][1] for n in nets]
+        if i == 0:
+            weight = np.concatenate(weights, axis=1)
+        elif i < len(nets[0]) - 1:
+            weight = np.zeros((hidden * members, hidden * members), np.float32)
+            for k, w in enumerate(weights):
+                weight[k * hidden:(k + 1) * hidden, k * hidden:(k + 1) * hidden] = w
+        else:
+            weight = np.concatenate(weights, axis=0) / members
+        bias = np.sum(biases, axis=0) / members if i == len(nets[0]) - 1 else np.concatenate(biases)
+        layers.append((weight.astype(np.float32), bias.astype(np.float32)))
+    return LumenScorer(mean.numpy(), std.numpy(), tuple(layers), threshold)
 
 
 def precision_recall(scorer: LumenScorer, frames: Sequence[FrameCandidates], threshold: float,
@@ -127,15 +148,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help=f"weights file (default {DEFAULT_WEIGHTS})")
     parser.add_argument("--every", type=int, default=3, help="use every N-th annotated frame (default 3)")
     parser.add_argument("--epochs", type=int, default=400, help="full-batch Adam steps (default 400)")
-    parser.add_argument("--seed", type=int, default=0, help="torch seed (default 0)")
+    parser.add_argument("--seed", type=int, default=0, help="torch seed of the first member (default 0)")
+    parser.add_argument("--members", type=int, default=5,
+                        help="perceptrons averaged (their mean logit), seeds --seed onwards (default 5)")
     parser.add_argument("--levels", type=int, default=16, help="grey levels per frame (default 16)")
     parser.add_argument("--work-size", type=int, default=128,
                         help="frames are downscaled to this longer side first (default 128)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
-        if args.every < 1 or args.epochs < 1:
-            raise ValueError("--every and --epochs must be at least 1")
+        if args.every < 1 or args.epochs < 1 or args.members < 1:
+            raise ValueError("--every, --epochs and --members must be at least 1")
         if args.levels < 2 or args.work_size < 16:
             raise ValueError("--levels must be at least 2 and --work-size at least 16")
         options = {"n_levels": args.levels, "work_size": args.work_size, "min_area_fraction": 0.002}
@@ -146,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     held = [f for i, s in enumerate(per_sequence) for f in s if i % 4 == 3]
     rest = [f for i, s in enumerate(per_sequence) for f in s if i % 4 != 3]
     if held and rest:
-        first = fit(rest, epochs=args.epochs, seed=args.seed)
+        first = fit(rest, epochs=args.epochs, seed=args.seed, members=args.members)
         scores = {float(t): precision_recall(first, held, float(t)) for t in THRESHOLDS}
         for t, (p, r) in scores.items():
             print(f"held-out threshold {t:.2f}: precision {p:.3f} recall {r:.3f}")
@@ -155,11 +178,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         threshold = 0.5
         print("fewer than four sequences: no held-out threshold choice, 0.5")
     every = [f for s in per_sequence for f in s]
-    scorer = fit(every, epochs=args.epochs, seed=args.seed, threshold=threshold)
+    scorer = fit(every, epochs=args.epochs, seed=args.seed, members=args.members, threshold=threshold)
     p, r = precision_recall(scorer, every, threshold)
     scorer = LumenScorer(scorer.mean, scorer.std, scorer.layers, threshold, options,
                          {"data": [str(d) for d in args.data], "every": args.every, "epochs": args.epochs,
-                          "seed": args.seed, "frames": len(every)})
+                          "seed": args.seed, "members": args.members, "frames": len(every)})
     scorer.save(args.out)
     print(f"threshold {threshold:.2f}; on all training frames precision {p:.3f} recall {r:.3f}; wrote {args.out}")
     return 0

@@ -13,7 +13,7 @@ from localization.detection import LumenDetector, to_gray
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame
 from localization.tracking import iou_matrix
-from localization.train_detector import main as train_main
+from localization.train_detector import FrameCandidates, fit, main as train_main
 from localization.types import Box
 
 
@@ -105,6 +105,25 @@ def test_refit_keeps_the_kmeans_lumens_and_boxes_each_inside_its_anchor(mask):
         assert count_matches(boxes, truth, 0.3) == 2, (seed, boxes, truth)
 
 
+@pytest.mark.parametrize("grey", [80, 100])
+def test_refit_adds_a_lumen_the_kmeans_detector_leaves_out_as_its_own_anchor(grey):
+    # The right lumen lit to a mid grey: out of K-means' darkest cluster, still a level set.
+    for seed in range(3):
+        frame, truth = synthetic_frame(lumens=CARINA, seed=seed)
+        inside = np.zeros(frame.shape[:2], np.uint8)
+        cv2.ellipse(inside, (round(0.68 * 256), round(0.48 * 256)), (round(0.07 * 256), round(0.10 * 256)), 0, 0, 360, 1, -1)
+        frame[inside > 0] = np.array([grey, 0.6 * grey, 0.7 * grey], np.uint8)
+        gray = to_gray(frame)
+        kmeans = LumenDetector().detect_gray(gray)
+        assert count_matches(kmeans, truth[1:], 0.3) == 0 and count_matches(kmeans, truth[:1], 0.3) == 1
+        boxes, anchors = RefitDetector().detect_anchored(gray)
+        assert count_matches(boxes, truth, 0.3) == 2, (seed, boxes, truth)
+        assert anchors[:len(kmeans)] == kmeans and boxes[len(kmeans):] == anchors[len(kmeans):]
+        assert RefitDetector(extra=None).detect_anchored(gray)[1] == kmeans
+    with pytest.raises(ValueError, match="extra"):
+        RefitDetector(extra=1.5)
+
+
 def test_refit_gives_a_level_set_box_to_one_lumen_only():
     # Two lumens joined by a dim bridge: the K-means detector keeps them apart, and a scorer that
     # prefers the largest candidates (weights on log area only) selects the level set holding both.
@@ -153,3 +172,16 @@ def test_training_refuses_test_sequences(tmp_path, capsys):
     write_recording(tmp_path / "t", [frame], ["TRA"], [boxes], meta={"split": "test"})
     assert train_main(["--data", str(tmp_path / "t"), "--out", str(tmp_path / "s.npz"), "--no-progress"]) == 2
     assert "test sequence" in capsys.readouterr().err and not (tmp_path / "s.npz").exists()
+
+
+def test_an_ensemble_scores_the_mean_logit_of_its_members():
+    frames = []
+    for seed, layout in enumerate([CARINA, CARINA[:1], CARINA[1:]]):
+        frame, boxes = synthetic_frame(lumens=layout, seed=seed)
+        cand = candidates(to_gray(frame))
+        frames.append(FrameCandidates(cand.features, cand.boxes * np.tile(cand.scale, 2).astype(np.float32), boxes))
+    x = np.concatenate([f.features for f in frames])
+    members = [fit(frames, epochs=10, seed=s) for s in (3, 4)]
+    logit = np.mean([np.log(m(x)) - np.log1p(-m(x)) for m in members], axis=0)
+    np.testing.assert_allclose(fit(frames, epochs=10, seed=3, members=2)(x), 1 / (1 + np.exp(-logit)), rtol=1e-4, atol=1e-6)
+    assert not np.allclose(members[0](x), members[1](x))
