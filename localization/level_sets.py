@@ -285,6 +285,10 @@ the validation anatomies 51-60 125 of 140 targets (SPL 0.83, localization 83.5 %
 on 101-110 136 of 140 (SPL 0.93, 90.4 %) against 139 (102 and 108 LB4+5, 110 LB1+2 and LB4+5; 106
 RB9+10 won) (``benchmarks/results/navigation_scripted_anatomies_51-60_refit.json``,
 ``navigation_scripted_refit.json``; the PPO file ``navigation_ppo_refit.json`` is session 29's scorer's).
+This detector with the new scorer: 130 of 140 on 51-60 (SPL 0.90, localization 88.0 %; 131 before: 59's
+five targets beyond BI won, 56's five lost; ``navigation_scripted_anatomies_51-60_levelset.json``), and on
+101-110 19 of the first 26 (22 before; stopped for time, so ``navigation_scripted_levelset.json`` and the
+PPO files stay session 29's).
 Traced (anatomy 51 to BI, ``python -m envs.run --trace``; the same with the new scorer and no added
 lumens, so the scorer's boxes, not the added lumens, start it): the RMB lumen's box shrinks to about half
 its area while the tip is still in the trachea, the estimate moves to RMB 18 frames early and module B

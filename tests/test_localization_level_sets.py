@@ -160,7 +160,7 @@ def test_training_writes_a_scorer_that_finds_the_lumens_it_was_trained_on(tmp_pa
         write_recording(tmp_path / "data" / f"seq{s}", frames, ["TRA"] * 6, lumens)
     out = tmp_path / "scorer.npz"
     assert train_main(["--data", str(tmp_path / "data"), "--out", str(out), "--every", "1", "--epochs", "150",
-                       "--no-progress"]) == 0
+                       "--members", "1", "--no-progress"]) == 0
     assert "held-out threshold" in capsys.readouterr().out
     detector = LevelSetDetector(out)
     frame, truth = synthetic_frame(lumens=CARINA, seed=99)
