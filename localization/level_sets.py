@@ -279,22 +279,23 @@ with the best F1 on the training and switch sequences (every second frame, floor
 to meet the detection target, and replayed BT / BT+D 93.3 / **94.7 %** (forward-only 95.4, forward-backward
 93.8 %; B1-B4 85.5, 61.6, 80.3, 78.8 %), every issue-3 target, all constants chosen on training
 sequences. (The test sequences recorded on this machine hold 7442 true boxes, the committed K-means
-result's recording 7440; see the README.) In closed loop it loses (``python -m agents.evaluate --policy scripted --detector refit``, seed 0): on
-the validation anatomies 51-60 125 of 140 targets (SPL 0.83, localization 83.5 %) against 136 with session
-29's scorer and K-means' 137 (anatomies 51 and 58 lose every target beyond BI, 56 LB4+5; 57 LB4+5 won),
+result's recording 7440; see the README.) In closed loop it loses (``python -m agents.evaluate --policy
+scripted --detector refit``, seed 0): on the validation anatomies 51-60 125 of 140 targets (SPL 0.83,
+localization 83.5 %) against 136 with session 29's scorer and K-means' 137 (anatomies 51 and 58 lose
+every target beyond BI, 56 LB4+5; 57 LB4+5 won),
 on 101-110 136 of 140 (SPL 0.93, 90.4 %) against 139 (102 and 108 LB4+5, 110 LB1+2 and LB4+5; 106
 RB9+10 won) (``benchmarks/results/navigation_scripted_anatomies_51-60_refit.json``,
 ``navigation_scripted_refit.json``; the PPO file ``navigation_ppo_refit.json`` is session 29's scorer's).
-This detector with the new scorer: 130 of 140 on 51-60 (SPL 0.90, localization 88.0 %; 131 before: 59's
-five targets beyond BI won, 56's five lost; ``navigation_scripted_anatomies_51-60_levelset.json``), and on
-101-110 19 of the first 26 (22 before; stopped for time, so ``navigation_scripted_levelset.json`` and the
-PPO files stay session 29's).
 Traced (anatomy 51 to BI, ``python -m envs.run --trace``; the same with the new scorer and no added
 lumens, so the scorer's boxes, not the added lumens, start it): the RMB lumen's box shrinks to about half
 its area while the tip is still in the trachea, the estimate moves to RMB 18 frames early and module B
 names the lone lumen BI (:func:`localization.association.way_on`), so BI's entry is read 3 frames after
 the tip enters RMB, the way the ground-truth boxes fail (README); with session 29's weights RMB is read
 12 frames early too, but module D holds BI's entry back and the episode reaches BI in 334 steps.
+This detector with the new scorer: 130 of 140 on 51-60 (SPL 0.90, localization 88.0 %; 131 before: 59's
+five targets beyond BI won, 56's five lost; ``navigation_scripted_anatomies_51-60_levelset.json``), and on
+101-110 19 of the first 26 (22 before; stopped for time, so ``navigation_scripted_levelset.json`` and the
+PPO files stay session 29's).
 """
 
 from __future__ import annotations
