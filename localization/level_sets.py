@@ -285,7 +285,8 @@ localization 83.5 %) against 136 with session 29's scorer and K-means' 137 (anat
 every target beyond BI, 56 LB4+5; 57 LB4+5 won),
 on 101-110 136 of 140 (SPL 0.93, 90.4 %) against 139 (102 and 108 LB4+5, 110 LB1+2 and LB4+5; 106
 RB9+10 won) (``benchmarks/results/navigation_scripted_anatomies_51-60_refit.json``,
-``navigation_scripted_refit.json``; the PPO file ``navigation_ppo_refit.json`` is session 29's scorer's).
+``navigation_scripted_refit.json``); the shipped PPO policy on 101-110 133 of 140, SPL 0.85, against 134
+and 0.84 (``navigation_ppo_refit.json``).
 Traced (anatomy 51 to BI, ``python -m envs.run --trace``; the same with the new scorer and no added
 lumens, so the scorer's boxes, not the added lumens, start it): the RMB lumen's box shrinks to about half
 its area while the tip is still in the trachea, the estimate moves to RMB 18 frames early and module B
