@@ -416,6 +416,20 @@ def select(boxes: np.ndarray, scores: np.ndarray, threshold: float, nest: float 
     return [int(order[i]) for i in kept]
 
 
+
+def frame_boxes(cand: Candidates) -> np.ndarray:
+    """The candidates' boxes in the frame's pixels (float64, x0 y0 x1 y1)."""
+    sx, sy = cand.scale
+    return cand.boxes.astype(np.float64) * np.array([sx, sy, sx, sy])
+
+
+def kept_boxes(boxes: np.ndarray, scores: np.ndarray, threshold: float, nest: float) -> list[Box]:
+    """The boxes :func:`select` keeps, as :class:`Box` in order of decreasing area: what
+    :class:`LevelSetDetector` reports, and what :class:`RefitDetector` adds from."""
+    found = sorted((boxes[i] for i in select(boxes, scores, threshold, nest)),
+                   key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
+    return [Box(*map(float, b)) for b in found]
+
 @dataclass(frozen=True)
 class LumenScorer:
     """The trained perceptron: standardised :data:`FEATURES` in, probability of a true lumen out."""
@@ -504,10 +518,7 @@ class LevelSetDetector:
         cand = candidates(gray, **self.options)
         if not len(cand.boxes):
             return []
-        kept = select(cand.boxes, self.scorer(cand.features), self.threshold, self.nest)
-        sx, sy = cand.scale
-        found = sorted((cand.boxes[i] for i in kept), key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
-        return [Box(float(b[0]) * sx, float(b[1]) * sy, float(b[2]) * sx, float(b[3]) * sy) for b in found]
+        return kept_boxes(frame_boxes(cand), self.scorer(cand.features), self.threshold, self.nest)
 
     def detect_anchored(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
         """The boxes of :meth:`detect_gray`, each its own tracking anchor."""
@@ -559,8 +570,7 @@ class RefitDetector:
         cand = candidates(gray, **self.options)
         if not len(cand.boxes):
             return anchors, list(anchors)
-        sx, sy = cand.scale
-        c = cand.boxes.astype(np.float64) * np.array([sx, sy, sx, sy])
+        c = frame_boxes(cand)
         scores = self.scorer(cand.features)
         boxes = list(anchors)
         if anchors:
@@ -571,7 +581,8 @@ class RefitDetector:
             boxes = [Box(*map(float, c[best[j]])) if own[best[j], j] else a for j, a in enumerate(anchors)]
         if self.extra is None:
             return boxes, list(anchors)
-        kept = select(c, scores, max(self.extra, self.scorer.threshold), self.nest)
-        added = [c[i] for i in kept if not anchors or not nests(c[i:i + 1], k, self.apart).any()]
-        added = [Box(*map(float, b)) for b in sorted(added, key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))]
+        added = kept_boxes(c, scores, max(self.extra, self.scorer.threshold), self.nest)
+        if anchors and added:
+            apart = ~nests(np.asarray(added, np.float64), k, self.apart).any(axis=1)
+            added = [b for b, far in zip(added, apart) if far]
         return boxes + added, list(anchors) + added

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import block_diag
 
 from localization.detection import to_gray
 from localization.evaluate import count_matches
@@ -108,20 +109,12 @@ def fit(frames: Sequence[FrameCandidates], *, hidden: int = 32, epochs: int = 40
             opt.step()
         nets.append([(m.weight.detach().numpy().T, m.bias.detach().numpy()) for m in net
                      if isinstance(m, torch.nn.Linear)])
-    layers = []
-    for i in range(len(nets[0])):
-        weights, biases = [n[i][0] for n in nets], [n[i][1] for n in nets]
-        if i == 0:
-            weight = np.concatenate(weights, axis=1)
-        elif i < len(nets[0]) - 1:
-            weight = np.zeros((hidden * members, hidden * members), np.float32)
-            for k, w in enumerate(weights):
-                weight[k * hidden:(k + 1) * hidden, k * hidden:(k + 1) * hidden] = w
-        else:
-            weight = np.concatenate(weights, axis=0) / members
-        bias = np.sum(biases, axis=0) / members if i == len(nets[0]) - 1 else np.concatenate(biases)
-        layers.append((weight.astype(np.float32), bias.astype(np.float32)))
-    return LumenScorer(mean.numpy(), std.numpy(), tuple(layers), threshold)
+    (w_in, b_in), (w_hidden, b_hidden), (w_out, b_out) = (zip(*layer) for layer in zip(*nets))
+    layers = ((np.concatenate(w_in, axis=1), np.concatenate(b_in)),
+              (block_diag(*w_hidden), np.concatenate(b_hidden)),
+              (np.concatenate(w_out, axis=0) / members, np.mean(b_out, axis=0)))
+    layers = tuple((w.astype(np.float32), b.astype(np.float32)) for w, b in layers)
+    return LumenScorer(mean.numpy(), std.numpy(), layers, threshold)
 
 
 def precision_recall(scorer: LumenScorer, frames: Sequence[FrameCandidates], threshold: float,
