@@ -155,6 +155,30 @@ cells give 96.0 % at 2 mm/s, 97.8 at 6 and 97.6 at 10, and ``expansion_unit=None
 before. A frame without motion (red-out, pause) now moves nothing, where it used to pull the mass back
 to S_{t-1}: "no event" is evidence only while the scope moves.
 
+**Tried and not kept: the way-on entry gated by advance** (session 31, a ``way_on_advance`` parameter of
+the filter). A lone lumen read as the entry into :func:`~localization.association.way_on`'s child (BI from RMB)
+counted only once the scope had advanced a given amount since the location last changed (the running
+maximum of the flow's expansion summed, the deepest point :attr:`Observation.retraction` is measured
+from). The case: RMB is 15-25 mm long, but module B names its lone lumen BI as soon as the estimate
+reaches RMB, so BI's entry follows after the usual 14-23 frames of evidence; on every recorded sequence
+through RMB the estimate entered BI with the tip still in RMB (advance 0.34-0.87 since the estimate
+reached RMB on the training and switch sequences, the tip reaching BI only at 0.99-1.54), and in closed
+loop with the refitted boxes (anatomy 51) RMB was read 22 frames early and BI as the tip entered RMB,
+losing every target beyond BI. Replayed with K-means, BT / BT+D over the ten training and switch
+sequences: 88.2 / 88.3 % without it, 89.1 / 89.1 at 0.5, 89.7 / 89.6 at 0.65, **90.0 / 89.9 at 0.8**,
+88.9 / 88.6 at 1.0 (train02 loses 8 points from 1.0 on); at 0.8 the test sequences' BT 93.5 -> 95.3 %
+(test04 84.5 -> 97.1), BT+D unchanged. In closed loop (scripted policy, seed 0) at 0.8: K-means 51-60
+137 -> 137 of 140, episode for episode, but 101-110 139 -> **134** (102 to RB4+5, TriRLL and RB9+10, 106
+and 110 to RB4+5; 0.5 loses 4 of those 5); ``--detector refit`` 51-60 125 -> 129 (anatomy 51's five
+targets beyond BI won, 57 to RB4+5 lost; anatomy 58 is a module B mislabelling at RMB's entry, its
+three lumens all named TriRUL's orifices, and stays lost). Traced (102 to RB4+5, K-means): the gate
+holds BI's entry until the advance reaches 0.8, by when TriRUL's orifice has come into view beside BI's
+lumen; two children in view read as the branching point, the tip passes into BI and RLL7 with the
+estimate at RMB, and BI is read 120 frames late. Without the gate BI was read 33 frames early, before
+TriRUL appeared, and the scripted policy, steering on BI's lumen, went the right way. So reading BI
+early is what lets the closed loop through RMB when TriRUL's orifice shows late; a gate would have to
+come with an entry that TriRUL's orifice in view does not block once the tip is past it.
+
 Invariants: the belief sums to one, is finite, and moves at most one edge of the tree per frame (the
 likelihood is positive everywhere and only reweights the predicted mass, so no floor that would put
 mass on unreachable nodes is needed: the normaliser is at least ``min(miss_strong, miss_weak)``).

@@ -295,8 +295,9 @@ the tip enters RMB, the way the ground-truth boxes fail (README); with session 2
 12 frames early too, but module D holds BI's entry back and the episode reaches BI in 334 steps.
 This detector with the new scorer: 130 of 140 on 51-60 (SPL 0.90, localization 88.0 %; 131 before: 59's
 five targets beyond BI won, 56's five lost; ``navigation_scripted_anatomies_51-60_levelset.json``), and on
-101-110 19 of the first 26 (22 before; stopped for time, so ``navigation_scripted_levelset.json`` and the
-PPO files stay session 29's).
+101-110 120 of 140 (129 before; SPL 0.82, localization 81.0 %; 13 lost, five of them anatomy 106's right
+lower lobe, 4 won; ``navigation_scripted_levelset.json``, completed in session 31; the PPO file stays
+session 29's).
 """
 
 from __future__ import annotations
