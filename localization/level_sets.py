@@ -296,8 +296,8 @@ the tip enters RMB, the way the ground-truth boxes fail (README); with session 2
 This detector with the new scorer: 130 of 140 on 51-60 (SPL 0.90, localization 88.0 %; 131 before: 59's
 five targets beyond BI won, 56's five lost; ``navigation_scripted_anatomies_51-60_levelset.json``), and on
 101-110 120 of 140 (129 before; SPL 0.82, localization 81.0 %; 13 lost, five of them anatomy 106's right
-lower lobe, 4 won; ``navigation_scripted_levelset.json``, completed in session 31; the PPO file stays
-session 29's).
+lower lobe, 4 won; ``navigation_scripted_levelset.json``, completed in session 31); the PPO policy on
+101-110 125 of 140 as before (SPL 0.81, localization 84.4 %; 11 lost, 11 won; ``navigation_ppo_levelset.json``).
 """
 
 from __future__ import annotations
