@@ -417,7 +417,6 @@ def select(boxes: np.ndarray, scores: np.ndarray, threshold: float, nest: float 
     return [int(order[i]) for i in kept]
 
 
-
 def frame_boxes(cand: Candidates) -> np.ndarray:
     """The candidates' boxes in the frame's pixels (float64, x0 y0 x1 y1)."""
     sx, sy = cand.scale
@@ -430,6 +429,7 @@ def kept_boxes(boxes: np.ndarray, scores: np.ndarray, threshold: float, nest: fl
     found = sorted((boxes[i] for i in select(boxes, scores, threshold, nest)),
                    key=lambda b: -(b[2] - b[0]) * (b[3] - b[1]))
     return [Box(*map(float, b)) for b in found]
+
 
 @dataclass(frozen=True)
 class LumenScorer:

@@ -30,7 +30,7 @@ from scipy.linalg import block_diag
 
 from localization.detection import to_gray
 from localization.evaluate import count_matches
-from localization.level_sets import DEFAULT_WEIGHTS, FEATURES, LumenScorer, candidates, select
+from localization.level_sets import DEFAULT_WEIGHTS, FEATURES, LumenScorer, candidates, frame_boxes, select
 from localization.sequences import SequenceError, find_sequences, load_recording
 from localization.tracking import iou_matrix
 from localization.tree import AirwayTree
@@ -76,8 +76,7 @@ def collect(paths: Sequence[str | Path], every: int, options: Mapping[str, float
             if k % every or index not in rec.lumens:
                 continue
             cand = candidates(to_gray(frame), **options)
-            sx, sy = cand.scale
-            frames.append(FrameCandidates(cand.features, cand.boxes * np.array([sx, sy, sx, sy], np.float32),
+            frames.append(FrameCandidates(cand.features, frame_boxes(cand).astype(np.float32),
                                           list(rec.lumens[index])))
         out.append(frames)
     if not any(out):

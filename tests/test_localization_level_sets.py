@@ -8,7 +8,7 @@ import pytest
 
 from localization.evaluate import count_matches
 from localization.level_sets import (DEFAULT_WEIGHTS, FEATURES, LevelSetDetector, LumenScorer, RefitDetector, candidates,
-                                     select)
+                                     frame_boxes, select)
 from localization.detection import LumenDetector, to_gray
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame
@@ -179,7 +179,7 @@ def test_an_ensemble_scores_the_mean_logit_of_its_members():
     for seed, layout in enumerate([CARINA, CARINA[:1], CARINA[1:]]):
         frame, boxes = synthetic_frame(lumens=layout, seed=seed)
         cand = candidates(to_gray(frame))
-        frames.append(FrameCandidates(cand.features, cand.boxes * np.tile(cand.scale, 2).astype(np.float32), boxes))
+        frames.append(FrameCandidates(cand.features, frame_boxes(cand).astype(np.float32), boxes))
     x = np.concatenate([f.features for f in frames])
     members = [fit(frames, epochs=10, seed=s) for s in (3, 4)]
     logit = np.mean([np.log(m(x)) - np.log1p(-m(x)) for m in members], axis=0)
