@@ -26,7 +26,9 @@ same whichever holds them: only ``--envs`` belongs to the algorithm.
 **Training anatomies only.** The validation anatomies (:data:`VALIDATION_ANATOMIES`, 51-60, used to choose
 between variants) and the evaluation anatomies (:data:`EVALUATION_ANATOMIES`, 101-120, where
 :mod:`agents.evaluate` measures the policy) are refused in ``--anatomies`` unless ``--allow-held-out``
-says so: a policy trained on them has no unseen anatomies left to be measured on.
+says so, as are the other anatomies of the test split of ``assets/datasets/splits.yaml``
+(:mod:`bronchosim.splits`: 11-14, 201-224, the CT patients): a policy trained on them has no unseen anatomies
+left to be measured on.
 
 **Warm start** (``--demos N``): PPO from scratch needs millions of rendered steps to find the lumen at all
 (a rendered, localized step costs about 10 ms on one core). With ``--demos N`` the policy is first fitted
@@ -93,6 +95,7 @@ import numpy as np
 from bronchosim.cli import EXIT_CODES_HELP, ArgumentParser, InputError, entry
 from bronchosim.outputs import atomic_write, check_output_file, check_output_folder
 from bronchosim.pool import add_ray_argument
+from bronchosim.splits import split_of
 
 DEFAULT_ANATOMIES = tuple(range(21, 51))  # the training anatomies; 61-90 are training anatomies too
 VALIDATION_ANATOMIES = tuple(range(51, 61))  # held out: for choosing between variants
@@ -816,7 +819,8 @@ def _train(
 
 
 def _held_out(anatomies: Sequence[int | str]) -> str | None:
-    """What is wrong with training on ``anatomies``: the validation and evaluation anatomies among them, or None."""
+    """What is wrong with training on ``anatomies``: the validation and evaluation anatomies among them, and
+    the other anatomies of the test split (``assets/datasets/splits.yaml``, :mod:`bronchosim.splits`), or None."""
     parts = []
     for name, held in (("evaluation", EVALUATION_ANATOMIES), ("validation", VALIDATION_ANATOMIES)):
         found = [str(a) for a in anatomies if a in held]
@@ -824,6 +828,11 @@ def _held_out(anatomies: Sequence[int | str]) -> str | None:
             article = "an" if name[0] in "aeiou" else "a"
             kind = f"is {article} {name} anatomy" if len(found) == 1 else f"are {name} anatomies"
             parts.append(f"{', '.join(found)} {kind} ({held[0]}-{held[-1]})")
+    held = set(EVALUATION_ANATOMIES) | set(VALIDATION_ANATOMIES)
+    test = [str(a) for a in anatomies if a not in held and split_of(a) == "test"]
+    if test:
+        kind = "is a test anatomy" if len(test) == 1 else "are test anatomies"
+        parts.append(f"{', '.join(test)} {kind} (the test split of assets/datasets/splits.yaml)")
     return "; ".join(parts) or None
 
 
@@ -842,14 +851,14 @@ def _parser() -> ArgumentParser:
         help=f"training anatomies: seeds, imported names or NAME:SEED variations of them, comma-separated, "
         f"A-B for a span of seeds (NAME:A-B of variations); "
         f"default {train_span}; the validation ({VALIDATION_ANATOMIES[0]}-{VALIDATION_ANATOMIES[-1]}) "
-        f"and evaluation ({EVALUATION_ANATOMIES[0]}-{EVALUATION_ANATOMIES[-1]}) anatomies are refused "
-        "unless --allow-held-out",
+        f"and evaluation ({EVALUATION_ANATOMIES[0]}-{EVALUATION_ANATOMIES[-1]}) anatomies and the test split "
+        "of assets/datasets/splits.yaml are refused unless --allow-held-out",
     )
     p.add_argument(
         "--allow-held-out",
         action="store_true",
-        help="train on validation or evaluation anatomies too (the policy can then no longer be measured "
-        "on them as unseen anatomies)",
+        help="train on validation, evaluation or test-split anatomies too (the policy can then no longer be "
+        "measured on them as unseen anatomies)",
     )
     p.add_argument("--targets", default="all", help="comma-separated targets, or 'all' (the 14 non-root nodes)")
     p.add_argument(

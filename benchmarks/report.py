@@ -820,8 +820,54 @@ def ct_benchmark(res: Results) -> list[str]:
     return lines + sources(res, [CT_EVALUATION, *(name for _, name, _ in nav)])
 
 
+# The held-out test set (assets/datasets/heldout_test.yaml), evaluated with each preset: (preset, file).
+HELDOUT_EVALUATION = [("default", "evaluation_heldout.json"), ("paper", "evaluation_heldout_paper.json")]
+
+
+def heldout_benchmark(res: Results) -> list[str]:
+    """Localization on the held-out test set, per preset, by profile and by appearance and breathing."""
+    first = res(HELDOUT_EVALUATION[0][1])
+    seqs = first["sequences"]
+    anatomies = {s["meta"]["anatomy"] for s in seqs}
+    lines = [
+        "## Held-out test set",
+        "",
+        f"Localization on the {len(seqs)} sequences of `assets/datasets/heldout_test.yaml` "
+        f"({sum(s['frames'] for s in seqs)} frames) in {len(anatomies)} procedural anatomies that no other file "
+        "uses, in the test split of `assets/datasets/splits.yaml`: reported, never used to choose anything (the "
+        "tuning and training commands refuse its sequences). Both profiles, targets at every node below the "
+        "trachea, a third of the sequences with strong appearance randomization and 10 mm breathing. Average "
+        "per-sequence accuracy (%), and module A's detection at IoU > 0.3, per localizer preset "
+        "(`--localizer`).",
+        "",
+    ]
+    for preset, name in HELDOUT_EVALUATION:
+        data = res(name)
+        methods = data["methods"]
+        groups: dict[str, list[dict[str, Any]]] = {"all": data["sequences"]}
+        for s in data["sequences"]:
+            groups.setdefault(str(s["meta"].get("profile")), []).append(s)
+        for s in data["sequences"]:
+            groups.setdefault(_looks(s["meta"]), []).append(s)
+        rows = [
+            [
+                group,
+                str(len(group_seqs)),
+                str(sum(s["frames"] for s in group_seqs)),
+                *(pct(sum(s["accuracy"][m] for s in group_seqs) / len(group_seqs)) for m in methods),
+            ]
+            for group, group_seqs in groups.items()
+        ]
+        det = data["detection"]["iou"]["0.3"] if data.get("detection") else {"precision": None, "recall": None}
+        lines += [f"Preset `{preset}` (detection P / R {pct(det['precision'])} / {pct(det['recall'])} %):", ""]
+        lines += table(["subset", "sequences", "frames", *methods], rows)
+        lines += [""]
+    return lines[:-1] + sources(res, [name for _, name in HELDOUT_EVALUATION])
+
+
 SECTIONS: list[Callable[[Results], list[str]]] = [
     localization_accuracy,
+    heldout_benchmark,
     presets,
     detection,
     real_frames,
@@ -870,12 +916,19 @@ def headline(res: Results) -> str:
     ev = res(EVALUATION["kmeans"])
     fwd, back = forward_split(ev, "BT+D")
     det = ev["detection"]["iou"]["0.3"]
+    held = res(HELDOUT_EVALUATION[0][1])
+    held_fwd, held_back = forward_split(held, "BT+D")
     s, p, rl = res("navigation_scripted.json"), res("navigation_ppo.json"), res(LEARNED_ON_TEST)
     sim = res("simulation.json")["env_step"]
     rows = [
         [
             f"localization, BT+D, {len(ev['sequences'])} test sequences (forward-only / forward-backward)",
             f"{pct(ev['average_accuracy']['BT+D'])} % ({pct(fwd)} / {pct(back)})",
+        ],
+        [
+            f"localization, BT+D, held-out test set, {len(held['sequences'])} sequences (forward-only / "
+            "forward-backward)",
+            f"{pct(held['average_accuracy']['BT+D'])} % ({pct(held_fwd)} / {pct(held_back)})",
         ],
         ["lumen detection, precision / recall", f"{pct(det['precision'])} / {pct(det['recall'])} %"],
         [

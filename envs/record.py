@@ -39,11 +39,13 @@ the localizer gets wrong under a policy's motion (bending in place, backing off 
 data is for. A profile's motion is
 smooth and planned; a policy's is not, and the localizer's accuracy on it differs (see the README).
 ``--set FILE`` records every sequence listed in a set file (see ``assets/datasets/bronchotop_sim.yaml``; an
-entry names a ``profile`` or a ``policy``) into ``OUT/<split>/<name>``.
+entry names a ``profile`` or a ``policy``) into ``OUT/<split>/<name>``. An entry may also give its own
+``appearance`` (a level, or ``LEVEL:FACTOR,...``, as ``--appearance``) and ``breathing`` (mm, as ``--breathing``);
+an entry without them takes the command's options (see ``assets/datasets/heldout_test.yaml``).
 ``--breathing MM`` makes the airway breathe (:mod:`envs.breathing`; recorded in ``meta.json``).
 ``--appearance LEVEL`` randomizes how the frames look (:mod:`envs.appearance`; with ``--set``, for every
-sequence); the motion, labels and node sequence stay those of ``none``, and the lumen boxes go through the
-same lens distortion and mask as the frames.
+sequence whose entry gives none); the motion, labels and node sequence stay those of ``none``, and the lumen
+boxes go through the same lens distortion and mask as the frames.
 
 What is written where (:func:`check_sequence_out`, checked for every sequence before the first is recorded):
 the recorder deletes or replaces only what it wrote. A new path or an empty folder is filled; a previous
@@ -80,7 +82,7 @@ from bronchosim.cli import EXIT_CODES_HELP, NOT_REACHED, ArgumentParser, InputEr
 from bronchosim.outputs import atomic_folder, check_output_folder, temp_beside
 from envs.anatomy.registry import anatomy_arg, parse_anatomy
 from envs.appearance import APPEARANCE_HELP, AppearanceConfig, appearance_arg
-from envs.breathing import BreathingConfig, breathing_arg
+from envs.breathing import BreathingConfig, breathing_arg, check_amplitude
 from envs.extras import EXTRAS, extras_arg
 from envs.motion import MotionProfile, builtin_profiles, load_profile
 from localization.presets import PRESET_HELP, PRESET_NAMES
@@ -88,7 +90,7 @@ from localization.sequences import RECORDING_ENTRIES, foreign_entries
 
 PROG = "python -m envs.record"
 SEQUENCE_FORMAT = "bronchosim-sequence/1"
-SET_FIELDS = ("name", "split", "anatomy", "target", "seed", "profile", "policy")
+SET_FIELDS = ("name", "split", "anatomy", "target", "seed", "profile", "policy", "appearance", "breathing")
 _OURS = "frames/, labels.csv, lumens.json, meta.json and the --extras folders (depth/, segmentation/, normals/, flow/)"
 
 
@@ -425,9 +427,10 @@ def plain_name(value: Any, where: str) -> str:
     return text
 
 
-def load_set(path: Path) -> list[SequenceSpec]:
+def load_set(path: Path, *, appearance: AppearanceConfig | None = None, breathing: float = 0.0) -> list[SequenceSpec]:
     """The sequences of a set file; a bad file or entry raises :class:`InputError` naming the file, the
-    sequence (its index) and the field."""
+    sequence (its index) and the field. ``appearance`` and ``breathing`` are those of an entry that does not
+    give its own (the command's ``--appearance`` and ``--breathing``; None: ``none``)."""
     import yaml
 
     try:
@@ -485,7 +488,24 @@ def load_set(path: Path) -> list[SequenceSpec]:
         profile = item.get("profile", "")
         if not isinstance(profile, str):
             raise InputError(f"{where}: field 'profile': {profile!r} is not a profile name or file")
-        specs.append(SequenceSpec(anatomy, target, profile, seed, name, split, policy=policy))
+        looks = appearance if appearance is not None else AppearanceConfig()
+        if "appearance" in item:
+            value = item["appearance"]
+            try:
+                if not isinstance(value, str):
+                    raise ValueError(f"{value!r} is not a level name")
+                looks = AppearanceConfig.parse(value)
+            except ValueError as exc:
+                raise InputError(f"{where}: field 'appearance': {exc} ({APPEARANCE_HELP})") from None
+        breath = breathing
+        if "breathing" in item:
+            try:
+                breath = check_amplitude(item["breathing"])
+            except ValueError as exc:
+                raise InputError(f"{where}: field 'breathing': {exc}") from None
+        specs.append(
+            SequenceSpec(anatomy, target, profile, seed, name, split, appearance=looks, breathing=breath, policy=policy)
+        )
     return specs
 
 
@@ -534,7 +554,7 @@ def _parser() -> argparse.ArgumentParser:
         type=appearance_arg,
         default=AppearanceConfig(),
         metavar="LEVEL",
-        help=APPEARANCE_HELP + " (with --set: for every sequence)",
+        help=APPEARANCE_HELP + " (with --set: for every sequence whose entry gives no appearance)",
     )
     p.add_argument(
         "--breathing",
@@ -542,7 +562,7 @@ def _parser() -> argparse.ArgumentParser:
         default=0.0,
         metavar="MM",
         help="breathing amplitude in mm at the deepest airway (envs/breathing.py), default 0 = still "
-        "(with --set: for every sequence)",
+        "(with --set: for every sequence whose entry gives no breathing)",
     )
     p.add_argument(
         "--out",
@@ -556,7 +576,8 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="FILE",
-        help="record every sequence of a set file into OUT/<split>/<name>",
+        help="record every sequence of a set file into OUT/<split>/<name> (an entry may give its own "
+        "appearance and breathing)",
     )
     p.add_argument(
         "--extras",
@@ -583,8 +604,8 @@ def _plan_set(args: argparse.Namespace, tree) -> list[tuple[SequenceSpec, Path, 
     from localization.tree import UnknownNodeError
 
     specs = [
-        replace(s, appearance=args.appearance, breathing=args.breathing, localizer=args.localizer)
-        for s in load_set(args.set)
+        replace(s, localizer=args.localizer)
+        for s in load_set(args.set, appearance=args.appearance, breathing=args.breathing)
     ]
     for k, s in enumerate(specs):
         field = "target"

@@ -14,6 +14,10 @@ Reported, and how:
 * **Localization accuracy** (Table III): the fraction of a sequence's frames whose estimated node equals
   the label; the average is the mean over sequences, as in the paper's per-dataset averages. Every
   method is reset at the start of each sequence and sees its frames in order, online.
+* **Per split**: the same average over the sequences of each split (``"splits"``): a sequence's split is its
+  ``meta.json`` anatomy's in ``assets/datasets/splits.yaml`` (:mod:`bronchosim.splits`), else the
+  ``split`` its ``meta.json`` names (a set file's split folder), else ``unassigned``; only the test split's
+  figures are results, the train and validation ones are what was fitted or chosen on.
 * **Latency**: wall time of each ``update`` call, median over all frames (and per sequence). Methods are
   run interleaved frame by frame, so each frame is decoded once and all methods see the same machine
   load.
@@ -81,7 +85,10 @@ JSON report (--json): {"format": "bronchotop-evaluation-v1", "methods": [run met
 "average_accuracy": {method: mean over sequences}, "latency_ms": {method: {"median": ms, "frames": n}},
 "detection": pooled DET or null, "detection_iou_thresholds": [0.3, 0.5], "predictions_method": method or null,
 "detector": "kmeans", "levelset", "refit" or "truth", "localizer": "default" or "paper",
+"splits": {split: {"sequences": n, "frames": n, "average_accuracy": {method: mean over its sequences}}},
 "provenance": {"command", "commit"}}
+Each sequence's "split" (also in its entry) is its meta.json anatomy's split in assets/datasets/splits.yaml
+(train, validation or test), else the "split" its meta.json names, else "unassigned".
 with DET = {"frames", "ground_truth", "detections", "latency_ms", "iou": {"0.3": {"matched", "precision",
 "recall"}, "0.5": {...}}} (precision/recall null when undefined).
 

@@ -29,6 +29,7 @@ from scipy.optimize import linear_sum_assignment
 
 from bronchosim.cli import InputError
 from bronchosim.outputs import atomic_write
+from bronchosim.splits import SPLITS, sequence_split
 from localization.baselines import RULES, tracking_baseline
 from localization.detectors import GroundTruthBoxes, check_truth
 from localization.pipeline import BronchoTop
@@ -52,6 +53,7 @@ PLOT_COLORS = {
 }
 IOU_THRESHOLDS = (0.3, 0.5)
 FORMAT = "bronchotop-evaluation-v1"
+UNASSIGNED = "unassigned"  # the split of a sequence whose anatomy is in no split and whose meta.json names none
 
 
 class Localizer(Protocol):
@@ -253,6 +255,7 @@ def summarize(
                 "path": str(r.recording.path),
                 "frames": len(r.recording),
                 "meta": r.recording.meta,
+                "split": sequence_split(r.recording.meta) or UNASSIGNED,
                 "accuracy": {m: r.accuracy(m) for m in methods},
                 "latency_ms": {m: _median_ms(r.seconds[m]) for m in methods},
                 "detection": None if r.detection is None else r.detection.to_json(),
@@ -274,7 +277,26 @@ def summarize(
         "detection": pooled.to_json() if pooled.frames else None,
         "detection_iou_thresholds": list(IOU_THRESHOLDS),
         "predictions_method": predictions_method,
+        "splits": split_averages(sequences, methods),
     }
+
+
+def split_averages(sequences: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per split (each sequence's ``"split"``: its anatomy's in ``assets/datasets/splits.yaml``, else its
+    ``meta.json``'s, :func:`bronchosim.splits.sequence_split`), the number of sequences and frames and each
+    method's mean accuracy over them; train, validation and test first, :data:`UNASSIGNED` last."""
+    names = list(dict.fromkeys(s["split"] for s in sequences))
+    order = [n for n in SPLITS if n in names] + sorted(n for n in names if n not in SPLITS and n != UNASSIGNED)
+    order += [UNASSIGNED] if UNASSIGNED in names else []
+    out = {}
+    for name in order:
+        group = [s for s in sequences if s["split"] == name]
+        out[name] = {
+            "sequences": len(group),
+            "frames": sum(s["frames"] for s in group),
+            "average_accuracy": {m: float(np.mean([s["accuracy"][m] for s in group])) for m in methods},
+        }
+    return out
 
 
 def format_tables(report: dict[str, Any]) -> str:
@@ -289,6 +311,9 @@ def format_tables(report: dict[str, Any]) -> str:
         out.write(f"{s['name']:<{width}}" + "".join(f"{100 * s['accuracy'][m]:8.2f}" for m in methods) + "\n")
     label = f"Average ({len(seqs)} sequences)"
     out.write(f"{label:<{width}}" + "".join(f"{100 * report['average_accuracy'][m]:8.2f}" for m in methods) + "\n")
+    for split, group in report.get("splits", {}).items():
+        label = f"  {split} split ({group['sequences']})"
+        out.write(f"{label:<{width}}" + "".join(f"{100 * group['average_accuracy'][m]:8.2f}" for m in methods) + "\n")
     out.write(
         f"{'Median latency (ms/frame)':<{width}}"
         + "".join(f"{report['latency_ms'][m]['median']:8.2f}" for m in methods)

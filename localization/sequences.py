@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from bronchosim.outputs import atomic_folder
+from bronchosim.splits import is_test_sequence
 from localization.frames import read_frame
 from localization.tree import AirwayTree, UnknownNodeError
 from localization.types import Box
@@ -72,8 +73,10 @@ class Recording:
 
     @property
     def is_test(self) -> bool:
-        """Whether ``meta.json`` marks it as a test-split sequence (training commands refuse those)."""
-        return self.meta is not None and self.meta.get("split") == "test"
+        """Whether it is a test sequence: its ``meta.json`` anatomy lies in the test split of
+        ``assets/datasets/splits.yaml``, or its ``meta.json`` says ``"split": "test"`` (training commands
+        refuse those, :func:`bronchosim.splits.check_training_sequence`)."""
+        return is_test_sequence(self.meta)
 
     def frames(self) -> Iterator[np.ndarray]:
         """The RGB uint8 frames in index order, decoded one at a time."""
@@ -208,6 +211,12 @@ def _read_lumens(path: Path, indices: set[int]) -> dict[int, tuple[Box, ...]]:
             raise SequenceError(f"{path}: frame {frame} has an empty box (need x1 > x0 and y1 > y0)")
         out[frame] = boxes
     return out
+
+
+def read_meta(directory: str | Path) -> dict[str, Any] | None:
+    """The parsed ``meta.json`` of a sequence folder (None without one); :class:`SequenceError` when malformed."""
+    path = Path(directory) / "meta.json"
+    return _read_meta(path) if path.exists() else None
 
 
 def _read_meta(path: Path) -> dict[str, Any]:

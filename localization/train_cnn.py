@@ -3,8 +3,9 @@
     python -m localization.train_cnn --data DIR [DIR ...] --out localization/weights/cnn.pt
 
 Each DIR is a sequence folder (``frames/``, ``labels.csv``; see :mod:`localization.sequences`) or a
-folder holding several. Sequences whose ``meta.json`` says ``"split": "test"`` are refused: B4 is
-trained on training sequences only.
+folder holding several. Test sequences (their ``meta.json`` anatomy in the test split of
+``assets/datasets/splits.yaml``, or ``"split": "test"`` in ``meta.json``) are refused unless ``--allow-test``:
+B4 is trained on training sequences only.
 
 Choices, and why:
 
@@ -43,6 +44,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from bronchosim.cli import EXIT_CODES_HELP, ArgumentParser, entry
 from bronchosim.outputs import check_output_file
+from bronchosim.splits import check_training_sequence
 from localization.baselines.keuth import (
     DEFAULT_INPUT_SIZE,
     CNNCheckpoint,
@@ -231,7 +233,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "holding several. " + EXIT_CODES_HELP,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="training sequence folders")
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="DIR",
+        help="training sequence folders (test-split anatomies, assets/datasets/splits.yaml, are refused unless "
+        "--allow-test)",
+    )
+    parser.add_argument(
+        "--allow-test",
+        action="store_true",
+        help="accept test-split sequences too (B4 is then no longer unseen on them)",
+    )
     parser.add_argument("--out", required=True, type=Path, help="checkpoint to write, e.g. localization/weights/cnn.pt")
     parser.add_argument("--epochs", type=int, default=6, help="passes over the training frames")
     parser.add_argument("--batch-size", type=int, default=64, help="frames per optimiser step")
@@ -256,9 +270,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--size must be at least 16, --stride and --threads at least 1")
         check_output_file(args.out, "--out")
         recordings = [load_recording(d, tree) for d in find_sequences(args.data)]
-        for rec in recordings:
-            if rec.is_test:
-                raise ValueError(f"{rec.path}: a test-split sequence (meta.json); train B4 on training sequences only")
+        if not args.allow_test:
+            for rec in recordings:
+                check_training_sequence(rec.path, rec.meta)
         masks = [
             validation_blocks(len(range(0, len(r), args.stride)), args.val_block, args.val_fraction) for r in recordings
         ]

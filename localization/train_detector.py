@@ -2,9 +2,11 @@
 
     python -m localization.train_detector [--data DIR ...] [--out PATH] [--every N] [--seed S] [--members M]
 
-Every ``--every``-th annotated frame of the training sequences (``lumens.json``; test sequences are
-refused) gives the level-set candidates of :func:`~localization.level_sets.candidates`, each labelled 1
-when it matches a ground-truth lumen box at IoU > 0.3 (the pipeline's own overlap), else 0.
+Every ``--every``-th annotated frame of the training sequences (``lumens.json``; test sequences, whose
+anatomy lies in the test split of ``assets/datasets/splits.yaml`` or whose ``meta.json`` says
+``"split": "test"``, are refused unless ``--allow-test``) gives the level-set candidates of
+:func:`~localization.level_sets.candidates`, each labelled 1 when it matches a ground-truth lumen box at
+IoU > 0.3 (the pipeline's own overlap), else 0.
 ``--members`` perceptrons (two hidden layers of 32, ReLU; torch seeds ``--seed`` onwards) are fitted by
 full-batch Adam on the binary cross-entropy, and the scorer is their mean logit. Why an ensemble: one
 perceptron's precision and recall move by up to a few points with the seed alone, and the average of
@@ -28,6 +30,7 @@ from scipy.linalg import block_diag
 
 from bronchosim.cli import EXIT_CODES_HELP, ArgumentParser, entry
 from bronchosim.outputs import check_output_file
+from bronchosim.splits import check_training_sequence
 from localization.detection import to_gray
 from localization.level_sets import DEFAULT_WEIGHTS, FEATURES, LumenScorer, candidates, frame_boxes, select
 from localization.scoring import count_matches
@@ -57,19 +60,25 @@ class FrameCandidates:
 
 
 def collect(
-    paths: Sequence[str | Path], every: int, options: Mapping[str, float], progress: bool = True
+    paths: Sequence[str | Path],
+    every: int,
+    options: Mapping[str, float],
+    progress: bool = True,
+    *,
+    allow_test: bool = False,
 ) -> list[list[FrameCandidates]]:
     """Per training sequence, the candidates (``options`` for :func:`candidates`) of every ``every``-th
-    annotated frame."""
+    annotated frame. A test sequence (:func:`bronchosim.splits.check_training_sequence`) raises before any
+    frame is read, unless ``allow_test``."""
     from tqdm import tqdm
 
     tree = AirwayTree.load()
     out = []
-    folders = find_sequences(paths)
-    for folder in tqdm(folders, unit="sequence", file=sys.stderr, disable=not progress):
-        rec = load_recording(folder, tree)
-        if rec.is_test:
-            raise SequenceError(f"{folder}: a test sequence; the scorer trains on training sequences only")
+    recordings = [load_recording(folder, tree) for folder in find_sequences(paths)]
+    if not allow_test:
+        for rec in recordings:
+            check_training_sequence(rec.path, rec.meta)
+    for rec in tqdm(recordings, unit="sequence", file=sys.stderr, disable=not progress):
         if rec.lumens is None:
             continue
         frames = []
@@ -157,7 +166,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         nargs="+",
         default=["data/sim/train", "data/sim/switch"],
         metavar="DIR",
-        help="training sequence folders or folders holding them (default data/sim/train data/sim/switch)",
+        help="training sequence folders or folders holding them (default data/sim/train data/sim/switch); "
+        "test-split anatomies (assets/datasets/splits.yaml) are refused unless --allow-test",
+    )
+    parser.add_argument(
+        "--allow-test",
+        action="store_true",
+        help="accept test-split sequences too (the detector is then no longer unseen on them)",
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help=f"weights file (default {DEFAULT_WEIGHTS})")
     parser.add_argument("--every", type=int, default=3, help="use every N-th annotated frame (default 3)")
@@ -182,7 +197,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--levels must be at least 2 and --work-size at least 16")
         check_output_file(args.out, "--out")
         options = {"n_levels": args.levels, "work_size": args.work_size, "min_area_fraction": 0.002}
-        per_sequence = collect(args.data, args.every, options, progress=not args.no_progress)
+        per_sequence = collect(
+            args.data, args.every, options, progress=not args.no_progress, allow_test=args.allow_test
+        )
     except ValueError as exc:  # SequenceError included
         print(f"error: {exc}", file=sys.stderr)
         return 2

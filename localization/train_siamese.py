@@ -7,7 +7,8 @@ training sequences and ``assets/datasets/switch_train.yaml``'s eight, all on tra
 
 A sequence directory holds ``frames/000000.png ...`` (RGB), ``labels.csv`` (columns ``frame,node``) and
 ``lumens.json`` (``{"frames": [{"frame": 0, "lumens": [{"node": "RMB", "box": [x0, y0, x1, y1]}, ...]}]}``,
-the ground-truth lumens of each frame).
+the ground-truth lumens of each frame). Test sequences (their ``meta.json`` anatomy in the test split of
+``assets/datasets/splits.yaml``, or ``"split": "test"`` in ``meta.json``) are refused unless ``--allow-test``.
 
 Pairs (``--pairing``). What module D asks is whether the location changed between I_last and I_change,
 so by default (``node``) a *different* pair is two frames of one sequence at two nodes (it straddles a
@@ -48,7 +49,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from bronchosim.cli import EXIT_CODES_HELP, ArgumentParser, entry
 from bronchosim.outputs import check_output_file
+from bronchosim.splits import check_training_sequence
 from localization.frames import read_frame
+from localization.sequences import read_meta
 from localization.switch import SiameseNet, preprocess, save_checkpoint, untrained_net
 
 
@@ -306,7 +309,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         nargs="+",
         required=True,
         metavar="DIR",
-        help="sequence directories (frames/, labels.csv, lumens.json)",
+        help="sequence directories (frames/, labels.csv, lumens.json); test-split anatomies "
+        "(assets/datasets/splits.yaml) are refused unless --allow-test",
+    )
+    parser.add_argument(
+        "--allow-test",
+        action="store_true",
+        help="accept test-split sequences too (module D is then no longer unseen on them)",
     )
     parser.add_argument(
         "--out", required=True, type=Path, help="checkpoint to write, e.g. localization/weights/siamese.pt"
@@ -344,6 +353,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tqdm import tqdm
 
     try:
+        if not args.allow_test:
+            for d in args.data:
+                check_training_sequence(d, read_meta(d))
         sequences = [load_sequence(d) for d in args.data]
         train_set, val_set = PairDataset.from_sequences(
             sequences, window=args.window, val_fraction=args.val_fraction, seed=args.seed, pairing=args.pairing

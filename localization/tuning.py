@@ -3,8 +3,10 @@
     python -m localization.tuning --data data/sim/train [--stage detection|localizer|switch|all]
                                   [--detector kmeans|levelset|refit|truth]
 
-Only training sequences may be given (the point is to never choose a parameter by test accuracy); the
-command refuses folders whose ``meta.json`` says ``"split": "test"``. Stages:
+Only training and validation sequences may be given (the point is to never choose a parameter by test
+accuracy); the command refuses folders whose ``meta.json`` anatomy lies in the test split of
+``assets/datasets/splits.yaml`` or whose ``meta.json`` says ``"split": "test"`` (:mod:`bronchosim.splits`),
+unless ``--allow-test``. Stages:
 
 * ``detection``: module A's detector (:class:`~localization.detection.LumenDetector`) against the
   ground-truth boxes of ``lumens.json``, precision and recall at IoU > 0.3 (one-to-one matching, as in
@@ -37,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from bronchosim.splits import check_training_sequence
 from localization.detection import LumenDetector
 from localization.detectors import MODULE_A, GroundTruthBoxes, check_truth, make_module_a
 from localization.scoring import count_matches
@@ -60,13 +63,15 @@ class LoadedSequence:
 def load_sequences(
     paths: Iterable[str | Path], tree: AirwayTree | None = None, *, allow_test: bool = False
 ) -> list[LoadedSequence]:
-    """Every sequence folder given or found below ``paths``, decoded. Test folders raise unless allowed."""
+    """Every sequence folder given or found below ``paths``, decoded. A test sequence (its anatomy in the test
+    split, :func:`bronchosim.splits.check_training_sequence`) raises, before any is decoded, unless allowed."""
     tree = tree if tree is not None else AirwayTree.load()
+    recordings = [load_recording(folder, tree) for folder in find_sequences(paths)]
+    if not allow_test:
+        for rec in recordings:
+            check_training_sequence(rec.path, rec.meta)
     out = []
-    for folder in find_sequences(paths):
-        rec = load_recording(folder, tree)
-        if not allow_test and rec.is_test:
-            raise ValueError(f"{folder}: a test sequence; tuning uses training sequences only")
+    for rec in recordings:
         out.append(LoadedSequence(rec.name, list(rec.frames()), rec.labels, rec.lumens, rec.frame_indices, rec.meta))
     if not out:
         raise ValueError("no sequence folders found")
@@ -423,7 +428,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = ArgumentParser(
         prog="python -m localization.tuning", description=__doc__.split("\n")[0], epilog=EXIT_CODES_HELP
     )
-    parser.add_argument("--data", nargs="+", required=True, metavar="DIR", help="training sequence folders")
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="DIR",
+        help="training or validation sequence folders (test-split anatomies, assets/datasets/splits.yaml, are "
+        "refused unless --allow-test)",
+    )
+    parser.add_argument(
+        "--allow-test",
+        action="store_true",
+        help="accept test-split sequences too (then the constants chosen are no longer chosen without "
+        "looking at the test set)",
+    )
     parser.add_argument("--stage", choices=("detection", "localizer", "switch", "all"), default="all")
     parser.add_argument(
         "--weights",
@@ -441,7 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        seqs = load_sequences(args.data)
+        seqs = load_sequences(args.data, allow_test=args.allow_test)
         detector: Detector | None = None
         if args.detector != "kmeans":
             if args.stage in ("detection", "all"):

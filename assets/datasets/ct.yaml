@@ -1,8 +1,8 @@
 # The CT benchmark set: sequences in the two airways imported from real CT masks (patient1, patient2:
 # python -m envs.import_airway ../shared/data/airways/patientN/bronchialTree.nii.gz --name patientN) and in
 # their smooth seeded variations (patientN:SEED, envs/anatomy/variation.py). Recorded twice, plain and with
-# strong appearance randomization and 10 mm breathing (a set file holds no per-sequence looks or breathing:
-# both are options of the whole recording):
+# strong appearance randomization and 10 mm breathing (here options of the whole recording; an entry may
+# also give its own appearance and breathing, as heldout_test.yaml's do):
 #   python -m envs.record --set assets/datasets/ct.yaml --out data/ct
 #   python -m envs.record --set assets/datasets/ct.yaml --out data/ct_strong --appearance strong --breathing 10
 # writes data/ct{,_strong}/<split>/<name>/ for each entry (entries already complete are kept).
