@@ -208,10 +208,11 @@ def presets(res: Results) -> list[str]:
         "",
         f"Average per-sequence accuracy (%) of BT and BT+D on the {len(first)} test sequences of "
         "`assets/datasets/bronchotop_sim.yaml` with each preset of `localization/presets.py` (`--localizer`): "
-        "`default`, BronchoTop as it ships, and `paper`, modules A-D as the paper writes them and its authors' "
-        "code where the text is silent (its Table III setting), each with its own module A; BT+D on the "
+        "`default`, BronchoTop as it ships, `paper`, modules A-D as the paper writes them and its authors' "
+        "code where the text is silent (its Table III setting), and `view`, `default` with module B as inference "
+        "under the view model (see [The view model](#the-view-model)), each with its own module A; BT+D on the "
         "forward-only and forward-backward sequences, and "
-        "module A's detection precision / recall at IoU > 0.3. Both presets run on the same recordings, made "
+        "module A's detection precision / recall at IoU > 0.3. The presets run on the same recordings, made "
         "at the commit below (the first table's files may come from earlier recordings).",
         "",
     ]
@@ -865,10 +866,116 @@ def heldout_benchmark(res: Results) -> list[str]:
     return lines[:-1] + sources(res, [name for _, name in HELDOUT_EVALUATION])
 
 
+VIEW_VALIDATION = (("default", "evaluation_validation_default.json"), ("view", "evaluation_validation_view.json"))
+VIEW_ROLL = (("default", "sweep_roll_default.json"), ("view", "sweep_roll_view.json"))
+VIEW_NAVIGATION = (("default", "navigation_validation_default.json"), ("view", "navigation_validation_view.json"))
+
+
+def view_model(res: Results) -> list[str]:
+    check = res("view_model.json")
+    models = check["models"]
+    ref, vm = models["unit azimuths"], models["view model"]
+    rows = [
+        [
+            f"`{node}`",
+            str(vm["nodes"][node]["pairs"]),
+            f"{vm['nodes'][node]['median_angle_deg']:.1f}",
+            f"{ref['nodes'][node]['median_angle_deg']:.1f}" if node in ref["nodes"] else "",
+        ]
+        for node in vm["nodes"]
+    ]
+    rows.append(
+        [
+            "all",
+            str(vm["pooled"]["pairs"]),
+            f"{vm['pooled']['median_angle_deg']:.1f}",
+            f"{ref['pooled']['median_angle_deg']:.1f}",
+        ]
+    )
+    lines = [
+        "## The view model",
+        "",
+        "`localization/view_model.py` computes, from `tree.yaml` and the camera only, where every orifice of a "
+        "node shows, how far it spreads over patients and how likely it is in view; `localization/"
+        "view_association.py` assigns the tracked lumens to those orifices (or to clutter) jointly with roll, "
+        "scale and shift, the roll carried by the optical flow's rotation (the `view` preset). "
+        f"`python -m benchmarks.view_model` compares the direction between every two ground-truth lumens of "
+        f"one node's orifices ({check['sequences']} recorded sequences of the training and validation splits) "
+        "with the model's, and with module B's `orifices` rule (unit vectors in the tree file's azimuths): median "
+        f"angle between them, degrees (the median observed pair is {check['length_ratio_median']:.2f} times the "
+        "model's length).",
+        "",
+    ]
+    lines += table(["node", "pairs", "view model", "unit azimuths"], rows)
+    lines += [
+        "",
+        "Localization accuracy (%) on the localizer's validation sequences (`assets/datasets/localizer_validation"
+        ".yaml`: 24 sequences in anatomies 51-60, a third with strong appearance and 10 mm breathing; and the CT "
+        "variants' train and validation sequences of `ct.yaml`, plain and strong), where the view model's "
+        "constants were chosen:",
+        "",
+    ]
+    evals = {name: res(file) for name, file in VIEW_VALIDATION}
+    rows = []
+    for name, data in evals.items():
+        acc = data["average_accuracy"]
+        rows.append([f"`{name}`", str(len(data["sequences"])), pct(acc.get("BT")), pct(acc.get("BT+D"))])
+    lines += table(["preset", "sequences", "BT", "BT+D"], rows)
+    lines += [
+        "",
+    ]
+    sweeps_ = {name: res(file) for name, file in VIEW_ROLL}
+    rolls = [str(r) for r in next(iter(sweeps_.values()))["grid"]["roll"]]
+    lines += [
+        f"Roll (`python -m localization.sweep --param roll={','.join(rolls)}`, validation anatomies): accuracy (%) "
+        "by the degrees the scope rolled in the trachea before the descent.",
+        "",
+    ]
+    rows = []
+    for name, data in sweeps_.items():
+        for method in ("BT", "BT+D"):
+            by_roll = {}
+            for roll in rolls:
+                accs = [c["accuracy"][method] for c in data["cells"] if str(c["params"].get("roll")) == roll]
+                by_roll[roll] = sum(accs) / len(accs) if accs else None
+            rows.append([f"`{name}` {method}", *(pct(by_roll[r]) for r in rolls)])
+    first = next(iter(sweeps_.values()))
+    lines += [
+        f"Anatomies {', '.join(map(str, first['anatomies']))}, targets {', '.join(first['targets'])}, seeds "
+        f"{', '.join(map(str, first['seeds']))}.",
+        "",
+    ]
+    lines += table(["preset, method", *(f"roll {r}" for r in rolls)], rows)
+    navs = {name: res(file) for name, file in VIEW_NAVIGATION}
+    first = next(iter(navs.values()))
+    lines += [
+        "",
+        f"Closed loop (`python -m agents.evaluate --policy scripted --localizer PRESET`), validation anatomies "
+        f"{anatomy_range(first)}, every target:",
+        "",
+    ]
+    lines += table(
+        ["preset", "episodes", "reached", "SPL", "localization"],
+        [
+            [
+                f"`{name}`",
+                str(d["overall"]["episodes"]),
+                reached(d),
+                f"{d['overall']['spl']:.2f}",
+                pct(d["overall"]["localization_accuracy"]),
+            ]
+            for name, d in navs.items()
+        ],
+    )
+    files = ["view_model.json", *(f for group in (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION) for _, f in group)]
+    return lines + sources(res, files)
+
+
 SECTIONS: list[Callable[[Results], list[str]]] = [
     localization_accuracy,
     heldout_benchmark,
     presets,
+    view_model,
     detection,
     real_frames,
     latency,

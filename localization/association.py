@@ -237,10 +237,10 @@ def associate(
     """
     if not tracks:
         return {}
-    handed = _hand_over(tracks)
+    handed = hand_over(tracks)
     if handed is not None:
         return handed
-    way_on = _lone_way_on(tracks, node, tree)
+    way_on = lone_way_on(tracks, node, tree)
     if way_on is not None:
         return way_on
     if frame_size is not None:
@@ -261,7 +261,7 @@ def associate(
     return min(candidates, key=lambda c: c[0])[1]
 
 
-def _hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
+def hand_over(tracks: Sequence[Track]) -> dict[int, str | None] | None:
     """The labels when the one lumen in view is unlabelled and lies inside the last box of the one lost
     labelled track that holds it (see HAND_OVER_INSIDE; tracking anchors, :class:`~localization.types.Track`):
     that track's label moves to it. Else None."""
@@ -285,7 +285,7 @@ def way_on(tree: AirwayTree, node: str) -> str | None:
     return shallow[0] if len(children) >= 2 and len(shallow) == 1 else None
 
 
-def _lone_way_on(tracks: Sequence[Track], node: str, tree: AirwayTree) -> dict[int, str | None] | None:
+def lone_way_on(tracks: Sequence[Track], node: str, tree: AirwayTree) -> dict[int, str | None] | None:
     """The labels when the one lumen in view is unlabelled, no track holds a label, and ``node`` has a
     :func:`way_on`: that lumen is it. Else None."""
     active = [t for t in tracks if t.active]
@@ -398,9 +398,10 @@ def _turn(q: Point, turn: complex) -> Point:
 
 
 # ------------------------------------------------------------------------------------ the paper's rule
-ASSOCIATIONS = ("orifices", "paper")
-"""Module B's rules by name: ``orifices`` (:func:`associate`, BronchoTop's) and ``paper``
-(:func:`associate_paper`, the rule as the paper writes it)."""
+ASSOCIATIONS = ("orifices", "paper", "view")
+"""Module B's rules by name: ``orifices`` (:func:`associate`, BronchoTop's), ``paper``
+(:func:`associate_paper`, the rule as the paper writes it) and ``view`` (inference under the view model,
+:class:`~localization.view_association.ViewAssociation`)."""
 
 
 @cache

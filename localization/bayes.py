@@ -101,6 +101,13 @@ one, its lumen labelled inside a child (strong while the sibling's lost track re
 rise from one lumen to several while retracting, and the stay otherwise; no retraction rules, no
 centre gate, no own-branching-point exception. The time constants are the same parameters.
 
+**The view likelihood** (``likelihood="view"``, :mod:`localization.view_likelihood`): no event and no target
+node. For every node one transition from S_{t-1} (itself, its parent, its children), ``P(Z_t | k)`` is the
+probability of the tracked lumens under ``k``'s view (:mod:`localization.view_model`), the best assignment
+of the lumens to ``k``'s orifices, far end or clutter with the labels they carried into the frame as
+identities; the direction-gated transition and the weighting by expansion are the same. None of the
+constants above but the transition's and the expansion's take part.
+
 Invariants: the belief sums to one, is finite, and moves at most one edge of the tree per frame (the
 likelihood is positive everywhere and only reweights the predicted mass, so no floor that would put
 mass on unreachable nodes is needed: the normaliser is at least ``min(miss_strong, miss_weak)``).
@@ -117,9 +124,10 @@ from localization.association import entered_child, label_positions, orifices
 from localization.tree import AirwayTree
 from localization.types import Direction, Track
 
-LIKELIHOODS = ("events", "count")
-"""``P(Z_t | k)`` by name: ``events``, BronchoTop's (the module docstring), and ``count``, the paper's
-lumen-count likelihood as written (:meth:`TopologicalFilter.target`)."""
+LIKELIHOODS = ("events", "count", "view")
+"""``P(Z_t | k)`` by name: ``events``, BronchoTop's (the module docstring), ``count``, the paper's
+lumen-count likelihood as written (:meth:`TopologicalFilter.target`), and ``view``, the probability of the
+tracked lumens under each reachable node's view (:mod:`localization.view_likelihood`)."""
 
 
 @dataclass(frozen=True)
@@ -133,7 +141,9 @@ class Observation:
     ahead now is (the flow's expansion summed, floored at zero; see :class:`LumenCountMemory`).
     ``active_offsets``: how far each active track's box centre lies from the frame's centre, the larger
     of the horizontal and vertical offsets in fractions of the frame's width and height (0 at the
-    centre, 0.5 at an edge); None when the frame size was not given.
+    centre, 0.5 at an edge); None when the frame size was not given. ``tracks`` (with the labels they carried into
+    the frame, before module B: identities, not this frame's reading), ``frame_size`` and ``roll`` (module
+    B's, radians clockwise) are what the ``view`` likelihood reads.
     """
 
     n_active: int
@@ -142,6 +152,9 @@ class Observation:
     rise_age: int | None
     retraction: float = 0.0
     active_offsets: tuple[float, ...] | None = None
+    tracks: tuple[Track, ...] = ()
+    frame_size: tuple[int, int] | None = None
+    roll: float = 0.0
 
 
 class LumenCountMemory:
@@ -171,10 +184,16 @@ class LumenCountMemory:
         self._retraction = 0.0
 
     def observe(
-        self, tracks: Sequence[Track], expansion: float | None = None, frame_size: tuple[int, int] | None = None
+        self,
+        tracks: Sequence[Track],
+        expansion: float | None = None,
+        frame_size: tuple[int, int] | None = None,
+        roll: float = 0.0,
+        carried: Sequence[Track] | None = None,
     ) -> Observation:
         """This frame's observation; ``expansion`` from the flow (None: none), ``frame_size`` the
-        frame's (width, height) in pixels (None: offsets unknown)."""
+        frame's (width, height) in pixels (None: offsets unknown), ``roll`` module B's, ``carried`` the
+        tracks with the labels they carried into this frame, before module B (default ``tracks``)."""
         if expansion is not None and np.isfinite(expansion):
             self._retraction = max(0.0, self._retraction - expansion)
         active = [t for t in tracks if t.active]
@@ -200,6 +219,9 @@ class LumenCountMemory:
                 max(abs(t.box.center[0] / frame_size[0] - 0.5), abs(t.box.center[1] / frame_size[1] - 0.5))
                 for t in active
             ),
+            tracks=tuple(tracks if carried is None else carried),
+            frame_size=frame_size,
+            roll=roll,
         )
 
 
@@ -268,6 +290,11 @@ class TopologicalFilter:
         }
         self._counts = LumenCountMemory()
         self._belief = np.zeros(len(tree.nodes))
+        self._view = None
+        if likelihood == "view":
+            from localization.view_likelihood import ViewLikelihood
+
+            self._view = ViewLikelihood(tree)
         self.reset()
 
     def _matrix(self, p_move: float, *, forward: bool) -> np.ndarray:
@@ -298,12 +325,18 @@ class TopologicalFilter:
         return self.tree.nodes[int(np.argmax(self._belief))]
 
     def observe(
-        self, tracks: Sequence[Track], expansion: float | None = None, frame_size: tuple[int, int] | None = None
+        self,
+        tracks: Sequence[Track],
+        expansion: float | None = None,
+        frame_size: tuple[int, int] | None = None,
+        roll: float = 0.0,
+        carried: Sequence[Track] | None = None,
     ) -> Observation:
         """This frame's observation (call once a frame, also while a switch is on hold); ``expansion``
-        is the frame's flow expansion (:mod:`localization.flow`), None when there is none, and
-        ``frame_size`` the frame's (width, height) in pixels."""
-        return self._counts.observe(tracks, expansion, frame_size)
+        is the frame's flow expansion (:mod:`localization.flow`), None when there is none,
+        ``frame_size`` the frame's (width, height) in pixels, ``roll`` module B's (radians, clockwise) and
+        ``carried`` the tracks with the labels they carried into the frame (:class:`LumenCountMemory`)."""
+        return self._counts.observe(tracks, expansion, frame_size, roll, carried)
 
     def target(self, obs: Observation, direction: Direction) -> tuple[str, float]:
         """The node this observation points to, and ``P(Z | k)`` for every other node (the miss)."""
@@ -367,6 +400,8 @@ class TopologicalFilter:
 
     def likelihood(self, obs: Observation, direction: Direction) -> np.ndarray:
         """P(Z_t | k) for every node, up to a constant."""
+        if self._view is not None:
+            return self._view.likelihood(obs.tracks, self.node, obs.frame_size or (2, 2), obs.roll)
         target, miss = self.target(obs, direction)
         lik = np.full(len(self.tree.nodes), miss)
         lik[self.tree.index(target)] = 1.0

@@ -86,12 +86,10 @@ def gradient_weights(gray: np.ndarray) -> np.ndarray:
     return weights
 
 
-def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:
-    """Relative scale change per frame of a flow field about the image centre (positive = expanding).
-
-    Weighted least squares of ``f(p) = t + e (p - c)`` over the pixels, solved for ``(t_x, t_y, e)``;
-    all sums are separable in x and y, so no coordinate grid is built.
-    """
+def _similarity_system(flow: np.ndarray, weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The normal equations of the weighted least squares ``f(p) = t + e r + w J r`` (``r = p - c``, ``J r =
+    (-r_y, r_x)``) over the pixels, unknowns ``(t_x, t_y, e, w)``. All sums are separable in x and y, so no
+    coordinate grid is built."""
     h, w = flow.shape[:2]
     rx = np.arange(w, dtype=np.float64) - (w - 1) / 2.0
     ry = np.arange(h, dtype=np.float64) - (h - 1) / 2.0
@@ -101,17 +99,44 @@ def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:
     col, row = wt.sum(axis=0, dtype=np.float64), wt.sum(axis=1, dtype=np.float64)
     total, sx, sy = float(col.sum()), float(col @ rx), float(row @ ry)
     srr = float(col @ (rx * rx) + row @ (ry * ry))
-    normal = np.array([[total, 0.0, sx], [0.0, total, sy], [sx, sy, srr]])
+    normal = np.array([[total, 0.0, sx, -sy], [0.0, total, sy, sx], [sx, sy, srr, 0.0], [-sy, sx, 0.0, srr]])
     rhs = np.array(
         [
             float(wx.sum(dtype=np.float64)),
             float(wy.sum(dtype=np.float64)),
             float(wx.sum(axis=0, dtype=np.float64) @ rx + wy.sum(axis=1, dtype=np.float64) @ ry),
+            float(wy.sum(axis=0, dtype=np.float64) @ rx - wx.sum(axis=1, dtype=np.float64) @ ry),
         ]
     )
-    if total <= 0 or np.linalg.det(normal) <= 1e-12 * max(total * total * srr, 1e-300):
+    return normal, rhs
+
+
+def _expansion(normal: np.ndarray, rhs: np.ndarray) -> float:
+    n3, r3 = normal[:3, :3], rhs[:3]  # translation and expansion only
+    total, srr = n3[0, 0], n3[2, 2]
+    if total <= 0 or np.linalg.det(n3) <= 1e-12 * max(total * total * srr, 1e-300):
         return 0.0
-    return float(np.linalg.solve(normal, rhs)[2])
+    return float(np.linalg.solve(n3, r3)[2])
+
+
+def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """Relative scale change per frame of a flow field about the image centre (positive = expanding): the
+    weighted least squares of ``f(p) = t + e (p - c)`` over the pixels, solved for ``(t_x, t_y, e)``."""
+    return _expansion(*_similarity_system(flow, weights))
+
+
+def similarity_motion(flow: np.ndarray, weights: np.ndarray | None = None) -> tuple[float, float]:
+    """Relative scale change ``e`` (:func:`expansion`'s) and rotation ``w`` (radians, clockwise on the
+    image, x right and y down) per frame of a flow field about the image centre.
+
+    ``w`` from the four-parameter fit ``f(p) = t + e r + w J r``; ``e`` stays the three-parameter fit's,
+    which module C's time constants were set with. ``w`` is 0 when the weights are degenerate.
+    """
+    normal, rhs = _similarity_system(flow, weights)
+    e = _expansion(normal, rhs)
+    if normal[0, 0] <= 0 or normal[2, 2] <= 0 or np.linalg.cond(normal) > 1e12:
+        return e, 0.0
+    return e, float(np.linalg.solve(normal, rhs)[3])
 
 
 def motion_direction(
@@ -125,7 +150,10 @@ def motion_direction(
     frame their noise alone reaches an expansion of 0.014, three times the dead band, against 0.001
     weighted. The weighting also keeps a dark, textureless lumen from diluting a real zoom.
     """
-    e = expansion(flow, None if image is None else gradient_weights(image))
+    return _direction(expansion(flow, None if image is None else gradient_weights(image)), dead_band)
+
+
+def _direction(e: float, dead_band: float) -> tuple[Direction, float]:
     if not np.isfinite(e):
         return Direction.STILL, 0.0
     if abs(e) <= dead_band:
@@ -149,9 +177,11 @@ class MotionSensor:
         self.small_size = small_size
         self.dead_band = dead_band
         self._previous: np.ndarray | None = None
+        self.rotation = 0.0
 
     def reset(self) -> None:
         self._previous = None
+        self.rotation = 0.0
 
     def shrink(self, gray: np.ndarray) -> np.ndarray:
         """The ``small_size`` square copy the flow runs on."""
@@ -159,11 +189,16 @@ class MotionSensor:
 
     def direction(self, small: np.ndarray) -> tuple[Direction, float]:
         """Direction from the previous small frame to ``small``, which becomes the previous one, and the
-        expansion it was decided on (0 for the first frame)."""
+        expansion it was decided on (0 for the first frame). :attr:`rotation` is then the image's rotation
+        over the frame (radians, clockwise; :func:`similarity_motion`)."""
         previous, self._previous = self._previous, small
+        self.rotation = 0.0
         if previous is None:
             return Direction.STILL, 0.0
-        return motion_direction(self.flow(previous, small), self.dead_band, image=previous)
+        e, self.rotation = similarity_motion(self.flow(previous, small), gradient_weights(previous))
+        if not np.isfinite(self.rotation):
+            self.rotation = 0.0
+        return _direction(e, self.dead_band)
 
     def __call__(self, gray: np.ndarray) -> Direction:
         return self.direction(self.shrink(gray))[0]

@@ -92,7 +92,13 @@ class BronchoTop:
         self.detector = detector if detector is not None else _SHIPPED.make_detector()
         self.association = association
         self.branching_reference = branching_reference
-        self._associate = associate if association == "orifices" else associate_paper
+        if association == "view":
+            from localization.view_association import ViewAssociation
+            from localization.view_model import ViewModel
+
+            self._associate: Any = ViewAssociation(ViewModel(self.tree))
+        else:
+            self._associate = associate if association == "orifices" else associate_paper
         self.tracker = IoUTracker(
             iou_threshold=iou_threshold, max_lost=max_lost, min_hits=min_hits, split_merges=split_merges
         )
@@ -150,6 +156,8 @@ class BronchoTop:
         """Start a new stream: no tracks, no previous frame, all mass at the root (TRA)."""
         self.tracker.reset()
         self.filter.reset()
+        if hasattr(self._associate, "reset"):  # module B's per-stream state (the carried roll)
+            self._associate.reset()
         if self.verifier is not None:
             self.verifier.reset()
         if hasattr(self.detector, "reset"):  # module A's per-stream state (its field of view)
@@ -178,13 +186,17 @@ class BronchoTop:
         t2 = perf_counter()
         tracks = self.tracker.update(boxes, anchors)
         t3 = perf_counter()
+        direction, expansion = self.motion.direction(small)
+        t4 = perf_counter()
+        if hasattr(self._associate, "turn"):  # module B carries the roll by the flow's rotation
+            self._associate.turn(self.motion.rotation)
+        carried = tracks  # the labels the tracks carry from earlier frames: identities, not this frame's reading
         tracks = self.tracker.set_labels(
             self._associate(tracks, self.filter.node, self.tree, (gray.shape[1], gray.shape[0]))
         )
-        t4 = perf_counter()
-        direction, expansion = self.motion.direction(small)
         t5 = perf_counter()
-        obs = self.filter.observe(tracks, expansion, (gray.shape[1], gray.shape[0]))
+        roll = getattr(self._associate, "roll", 0.0)
+        obs = self.filter.observe(tracks, expansion, (gray.shape[1], gray.shape[0]), roll, carried)
         # Module D's forward reference: a frame showing the branching point of the location the labels
         # were given at (two or more active lumens, not all inside one child of it).
         branching = obs.n_active >= 2 and entered_child(self.tree, self.filter.node, obs.active_labels) is None
@@ -212,8 +224,8 @@ class BronchoTop:
             "preprocess": t1 - t0,
             "detect": t2 - t1,
             "track": t3 - t2,
-            "associate": t4 - t3,
-            "flow": t5 - t4,
+            "flow": t4 - t3,
+            "associate": t5 - t4,
             "filter_verify": t6 - t5,
             "total": t6 - t0,
         }

@@ -2,7 +2,7 @@
 
 A :class:`LocalizerConfig` is a frozen record of every choice :class:`~localization.pipeline.BronchoTop`
 makes that the two presets differ in; ``BronchoTop.from_config(PRESETS[name])``, ``BronchoTop.default()``
-and ``BronchoTop.paper()`` build them, and ``--localizer paper|default`` chooses one on every command
+and ``BronchoTop.paper()`` build them, and ``--localizer paper|default|view`` chooses one on every command
 that runs the localizer. The field defaults are the shipped localizer, so ``LocalizerConfig()`` is the
 ``default`` preset and ``BronchoTop()`` is ``BronchoTop.default()``.
 
@@ -135,18 +135,20 @@ PRESETS: dict[str, LocalizerConfig] = {
         branching_reference=False,
     ),
     "default": LocalizerConfig(),
+    "view": LocalizerConfig(name="view", association="view"),
 }
-"""The presets by name (module docstring)."""
+"""The presets by name (module docstring). ``view`` is ``default`` with module B as inference under the view
+model (:mod:`localization.view_association`), the localizer being built towards; ``default`` ships."""
 
 PRESET_NAMES = tuple(PRESETS)
 PRESET_HELP = (
-    "localizer preset: default (BronchoTop as it ships) or paper (modules A-D as the paper writes them, "
-    "localization/presets.py); default default"
+    "localizer preset: default (BronchoTop as it ships), paper (modules A-D as the paper writes them) or view "
+    "(default with module B under the view model); localization/presets.py; default default"
 )
 
 
 def preset(name: str) -> LocalizerConfig:
-    """The preset called ``name``; a one-line ValueError listing both otherwise."""
+    """The preset called ``name``; a one-line ValueError listing them otherwise."""
     if name not in PRESETS:
         raise ValueError(f"unknown localizer {name!r}; valid: {', '.join(PRESET_NAMES)}")
     return PRESETS[name]

@@ -51,3 +51,18 @@ def _random_walk(env, steps: int, seed: int, on_step: Callable[[dict], None] | N
 def random_walk() -> Callable[..., float]:
     """:func:`_random_walk`, for the stability tests of the environment with and without breathing."""
     return _random_walk
+
+
+@pytest.fixture(scope="session")
+def rendered() -> list[np.ndarray]:
+    """40 tip-camera frames of the nominal airway, the scope advancing down the trachea (real renderer)."""
+    from envs.bronchoscopy_env import BronchoscopyEnv
+
+    env = BronchoscopyEnv("RMB", observation="image", image_size=128)
+    try:
+        frames = [env.reset(seed=0)[0]]
+        for _ in range(39):
+            frames.append(env.step(np.array([0.0, 0.0, 1.0, 0.0], dtype=np.float32))[0])
+    finally:
+        env.close()
+    return frames

@@ -20,21 +20,6 @@ from localization.switch import SwitchVerifier
 from localization.types import Box, Direction, Track
 
 
-@pytest.fixture(scope="module")
-def rendered() -> list[np.ndarray]:
-    """40 tip-camera frames of the nominal airway, the scope advancing down the trachea (real renderer)."""
-    from envs.bronchoscopy_env import BronchoscopyEnv
-
-    env = BronchoscopyEnv("RMB", observation="image", image_size=128)
-    try:
-        frames = [env.reset(seed=0)[0]]
-        for _ in range(39):
-            frames.append(env.step(np.array([0.0, 0.0, 1.0, 0.0], dtype=np.float32))[0])
-    finally:
-        env.close()
-    return frames
-
-
 def _run(loc: BronchoTop, frames: list[np.ndarray]) -> list[tuple[str, np.ndarray, tuple]]:
     loc.reset()
     out = []
@@ -67,7 +52,7 @@ def test_the_paper_preset_uses_the_papers_modules(rendered, tree):
     paper, default = _run(bt, rendered), _run(BronchoTop.default(tree), rendered)
     assert any(p[2] != d[2] or not np.array_equal(p[1], d[1]) for p, d in zip(paper, default))
     assert not BronchoTop.paper(tree, use_switch_verification=False).verifier
-    with pytest.raises(ValueError, match="unknown localizer 'x'; valid: paper, default"):
+    with pytest.raises(ValueError, match="unknown localizer 'x'; valid: paper, default, view"):
         preset("x")
     with pytest.raises(dataclasses.FrozenInstanceError):
         PRESETS["paper"].max_lost = 3  # type: ignore[misc]
@@ -183,10 +168,10 @@ def test_every_localizer_command_takes_the_flag_and_refuses_a_bad_name(module, c
 
     main = importlib.import_module(module).main
     assert _status(main, ["--help"]) == 0
-    assert "--localizer {paper,default}" in capsys.readouterr().out
+    assert "--localizer {paper,default,view}" in capsys.readouterr().out
     assert _status(main, ["--localizer", "papr", "--data", "x", "--out", "x"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--localizer" in err[0] and "'paper', 'default'" in err[0]
+    assert len(err) == 1 and "--localizer" in err[0] and "'paper', 'default', 'view'" in err[0]
 
 
 def test_the_env_and_envs_run_run_the_paper_preset(tmp_path, capsys):
