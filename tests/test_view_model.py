@@ -174,3 +174,40 @@ def test_the_view_models_camera_is_the_simulated_scopes():
     xml = ET.parse(Path(__file__).resolve().parents[1] / "envs" / "scope.xml")
     fovys = {float(c.get("fovy")) for c in xml.iter("camera") if c.get("fovy") is not None}
     assert fovys == {SCOPE_FOVY_DEG}
+
+
+def test_the_view_model_benchmark_reads_real_ground_truth(tmp_path):
+    """benchmarks.view_model on a real recording (anatomy 1, down to TriLUL): the model's orifice pairs point
+    where the ground-truth lumens do, in both image axes (LMB's orifices lie one above the other)."""
+    import subprocess
+    import sys
+
+    from benchmarks.view_model import measure
+
+    out = tmp_path / "seq"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "envs.record",
+            "--anatomy",
+            "1",
+            "--target",
+            "TriLUL",
+            "--profile",
+            "forward",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr
+    report = measure([out])
+    model = report["models"]["view model"]
+    assert report["sequences"] == 1 and model["pooled"]["pairs"] > 50
+    assert sum(n["pairs"] for n in model["nodes"].values()) == model["pooled"]["pairs"]
+    assert model["nodes"]["TRA"]["median_angle_deg"] < 20.0
+    assert model["nodes"]["LMB"]["median_angle_deg"] < 30.0
