@@ -3,7 +3,11 @@ chosen before mujoco loads."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -66,3 +70,25 @@ def rendered() -> list[np.ndarray]:
     finally:
         env.close()
     return frames
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def command(module: str, *args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    """``python -m module args`` in a subprocess, from the checkout, headless."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env
+    )
+
+
+def refused(result: subprocess.CompletedProcess, *fragments: str) -> str:
+    """The one error line of a refused command, after checking its status, its stderr and its fragments."""
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(lines) == 1, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    return lines[0]

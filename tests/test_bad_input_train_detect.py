@@ -28,10 +28,7 @@ before reading any data.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
@@ -42,26 +39,9 @@ import pytest
 from agents.policies import DEFAULT_BC, MissingPolicyError, PolicyFileError, load_ppo
 from localization.frames import MAX_FRAME_PIXELS, read_frame
 from localization.synthetic import synthetic_frame
+from tests.conftest import command, refused
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def command(module: str, *args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run(
-        [sys.executable, "-m", module, *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env
-    )
-
-
-def refused(result: subprocess.CompletedProcess, *fragments: str) -> str:
-    """The one error line of a refused command, after checking its status, its stderr and its fragments."""
-    assert result.returncode == 2, result.stderr
-    assert "Traceback" not in result.stderr, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(lines) == 1, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
 
 
 # --- PPO policy files ------------------------------------------------------------------------------------

@@ -6,9 +6,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -28,29 +25,12 @@ from envs.appearance import AppearanceConfig
 from envs.record import _plan_set, load_set
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame
+from tests.conftest import command, refused
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASETS = ROOT / "assets" / "datasets"
 SET_FILES = sorted(p for p in DATASETS.glob("*.yaml") if p.name != "splits.yaml")
 HELDOUT = DATASETS / "heldout_test.yaml"
-
-
-def command(module: str, *args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.run(
-        [sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env
-    )
-
-
-def refused(result: subprocess.CompletedProcess, *fragments: str) -> str:
-    """The one ``error:`` line of a command that exited 2, checked for ``fragments``."""
-    assert result.returncode == 2, result.stderr
-    assert "Traceback" not in result.stderr, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(lines) == 1, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
 
 
 # --- the splits file ----------------------------------------------------------------------------------------
