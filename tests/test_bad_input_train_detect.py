@@ -41,9 +41,6 @@ from localization.frames import MAX_FRAME_PIXELS, read_frame
 from localization.synthetic import synthetic_frame
 from tests.conftest import command, refused
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 # --- PPO policy files ------------------------------------------------------------------------------------
 
 
