@@ -16,6 +16,8 @@ import envs  # noqa: F401  (selects MUJOCO_GL before anything imports mujoco)
 from localization.tree import AirwayTree
 
 RANDOM_ANATOMIES = (1, 2, 3)
+CT_MASK = Path(__file__).resolve().parents[2] / "shared" / "data" / "airways" / "patient1" / "bronchialTree.nii.gz"
+"""The real CT mask patient1 is imported from (``../shared``, beside the checkout)."""
 
 
 @pytest.fixture(scope="session")
@@ -92,3 +94,26 @@ def refused(result: subprocess.CompletedProcess, *fragments: str) -> str:
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
     return lines[0]
+
+
+@pytest.fixture(scope="session")
+def patient1_import(tmp_path_factory) -> Path:
+    """A temporary anatomy cache (never the user's) holding patient1 imported from its real CT mask, once a
+    session; skipped where the mask is not there."""
+    if not CT_MASK.is_file():
+        pytest.skip("the real CT masks are not there")
+    from envs.anatomy.importer import import_airway
+
+    root = tmp_path_factory.mktemp("ct-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("BRONCHOSIM_CACHE", str(root))
+        import_airway(CT_MASK, "patient1")
+    return root
+
+
+@pytest.fixture(scope="module")
+def ct_cache(patient1_import):
+    """:func:`patient1_import`'s cache as ``BRONCHOSIM_CACHE`` for the module that asks for it."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("BRONCHOSIM_CACHE", str(patient1_import))
+        yield patient1_import

@@ -2,8 +2,8 @@
 split, its anatomies are the imported CT airways or seeded variations of them (test: the base patients only),
 its targets and profiles exist, and one entry records through the real recorder.
 
-patient1 is imported into a temporary cache once per module (never the user's); the other patient's mask
-is checked to be there to import.
+patient1 is imported into a temporary cache once per test session (``ct_cache`` of conftest, never the
+user's); the other patient's mask is checked to be there to import.
 """
 
 from __future__ import annotations
@@ -24,28 +24,12 @@ from localization.tree import AirwayTree
 ROOT = Path(__file__).resolve().parents[1]
 SET = ROOT / "assets" / "datasets" / "ct.yaml"
 AIRWAYS = ROOT.parent / "shared" / "data" / "airways"
-MASK = AIRWAYS / "patient1" / "bronchialTree.nii.gz"
 SPLIT_PREFIX = {"test": "test", "train": "train", "validation": "val"}
 
 
 @pytest.fixture(scope="module")
 def specs():
     return load_set(SET)
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """patient1 imported into a temporary cache."""
-    if not MASK.is_file():
-        pytest.skip("the real CT masks are not there")
-    from envs.anatomy.importer import import_airway
-
-    mp = pytest.MonkeyPatch()
-    root = tmp_path_factory.mktemp("ct-cache")
-    mp.setenv("BRONCHOSIM_CACHE", str(root))
-    import_airway(MASK, "patient1")
-    yield root
-    mp.undo()
 
 
 def _base(anatomy: int | str) -> str:
@@ -77,14 +61,14 @@ def test_targets_and_profiles_exist(specs) -> None:
     assert len({s.target for s in specs}) >= 5
 
 
-def test_anatomies_are_importable_or_valid_specs(specs, cache) -> None:
+def test_anatomies_are_importable_or_valid_specs(specs, ct_cache) -> None:
     for s in specs:
         assert (AIRWAYS / _base(s.anatomy) / "bronchialTree.nii.gz").is_file(), s.anatomy
         if _base(s.anatomy) == "patient1":
             assert parse_anatomy(s.anatomy) == s.anatomy
 
 
-def test_an_entry_records_20_frames(specs, cache, tmp_path) -> None:
+def test_an_entry_records_20_frames(specs, ct_cache, tmp_path) -> None:
     spec = next(s for s in specs if s.anatomy == "patient1")
     short = tmp_path / "short.yaml"  # the entry's own profile runs for hundreds of frames
     short.write_text("name: short\nsegments:\n  - {type: roll, angle_deg: 15, rate_deg_s: 30}\n")  # 15 frames

@@ -1,10 +1,10 @@
 """Seeded variations of an imported CT airway (``NAME:SEED``, envs/anatomy/variation.py).
 
-The real mask ``../shared/data/airways/patient1`` is imported into a temporary cache once per module; its
-variations are built there. Checked: the same seed gives the same warp and anatomy, other seeds differ,
-topology and labels are kept, the measured lengths, chord angles and radii follow the draws, the draws lie
-in tree.yaml's ranges, the warp does not fold, bad specs are one-line errors, and the environment runs on a
-variation.
+The real mask ``../shared/data/airways/patient1`` is imported into a temporary cache once per test session
+(``ct_cache`` of conftest); its variations are built there. Checked: the same seed gives the same warp and
+anatomy, other seeds differ, topology and labels are kept, the measured lengths, chord angles and radii follow
+the draws, the draws lie in tree.yaml's ranges, the warp does not fold, bad specs are one-line errors, and the
+environment runs on a variation.
 """
 
 from __future__ import annotations
@@ -18,34 +18,21 @@ import pytest
 
 from envs.anatomy import variation as V
 from envs.anatomy.registry import UnknownAnatomyError, load_anatomy, parse_anatomies, parse_anatomy
+from tests.conftest import CT_MASK
 
-MASK = Path(__file__).resolve().parents[2] / "shared" / "data" / "airways" / "patient1" / "bronchialTree.nii.gz"
 ROOT = Path(__file__).resolve().parents[1]
 MM = 1e-3
 
-pytestmark = pytest.mark.skipif(not MASK.is_file(), reason="the real CT masks are not there")
+pytestmark = pytest.mark.skipif(not CT_MASK.is_file(), reason="the real CT masks are not there")
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """patient1 imported into a temporary cache (never the user's)."""
-    from envs.anatomy.importer import import_airway
-
-    mp = pytest.MonkeyPatch()
-    root = tmp_path_factory.mktemp("variation-cache")
-    mp.setenv("BRONCHOSIM_CACHE", str(root))
-    import_airway(MASK, "patient1")
-    yield root
-    mp.undo()
-
-
-@pytest.fixture(scope="module")
-def base(cache):
+def base(ct_cache):
     return load_anatomy("patient1")
 
 
 @pytest.fixture(scope="module")
-def variant(cache):
+def variant(ct_cache):
     return load_anatomy("patient1:3")
 
 
@@ -63,7 +50,7 @@ def _chord(anatomy, name: str) -> np.ndarray:
     return p[-1] - p[0]
 
 
-def test_parse_forms(cache):
+def test_parse_forms(ct_cache):
     assert parse_anatomy("patient1:07") == "patient1:7"
     assert parse_anatomy(" patient1:0 ") == "patient1:0"
     assert parse_anatomies("patient1:1-3,patient1,2,patient1:2") == [
@@ -86,14 +73,14 @@ def test_parse_forms(cache):
         ("3:4", ["imported airway", "procedural"]),
     ],
 )
-def test_bad_specs_are_one_line(cache, spec, words):
+def test_bad_specs_are_one_line(ct_cache, spec, words):
     with pytest.raises(UnknownAnatomyError) as exc:
         parse_anatomy(spec)
     msg = str(exc.value)
     assert "\n" not in msg and all(w in msg for w in words), msg
 
 
-def test_bad_spec_on_the_command_line(cache):
+def test_bad_spec_on_the_command_line(ct_cache):
     r = subprocess.run(
         [sys.executable, "-m", "envs.run", "--anatomy", "patient1:-1", "--target", "RMB"],
         cwd=ROOT,
