@@ -111,12 +111,22 @@ def _similarity_system(flow: np.ndarray, weights: np.ndarray | None) -> tuple[np
     return normal, rhs
 
 
+def _solve(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """The normal equations' solution, or None when the weights leave them degenerate (no weight, or a
+    determinant negligible against the product of the diagonal)."""
+    if normal[0, 0] <= 0 or np.linalg.det(normal) <= 1e-12 * max(float(np.prod(np.diag(normal))), 1e-300):
+        return None
+    return np.linalg.solve(normal, rhs)
+
+
 def _expansion(normal: np.ndarray, rhs: np.ndarray) -> float:
-    n3, r3 = normal[:3, :3], rhs[:3]  # translation and expansion only
-    total, srr = n3[0, 0], n3[2, 2]
-    if total <= 0 or np.linalg.det(n3) <= 1e-12 * max(total * total * srr, 1e-300):
-        return 0.0
-    return float(np.linalg.solve(n3, r3)[2])
+    solution = _solve(normal[:3, :3], rhs[:3])  # translation and expansion only
+    return 0.0 if solution is None else float(solution[2])
+
+
+def _rotation(normal: np.ndarray, rhs: np.ndarray) -> float:
+    solution = _solve(normal, rhs)
+    return 0.0 if solution is None or not np.isfinite(solution[3]) else float(solution[3])
 
 
 def expansion(flow: np.ndarray, weights: np.ndarray | None = None) -> float:
@@ -133,10 +143,7 @@ def similarity_motion(flow: np.ndarray, weights: np.ndarray | None = None) -> tu
     which module C's time constants were set with. ``w`` is 0 when the weights are degenerate.
     """
     normal, rhs = _similarity_system(flow, weights)
-    e = _expansion(normal, rhs)
-    if normal[0, 0] <= 0 or normal[2, 2] <= 0 or np.linalg.cond(normal) > 1e12:
-        return e, 0.0
-    return e, float(np.linalg.solve(normal, rhs)[3])
+    return _expansion(normal, rhs), _rotation(normal, rhs)
 
 
 def motion_direction(
@@ -177,11 +184,11 @@ class MotionSensor:
         self.small_size = small_size
         self.dead_band = dead_band
         self._previous: np.ndarray | None = None
-        self.rotation = 0.0
+        self._system: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's flow fit
 
     def reset(self) -> None:
         self._previous = None
-        self.rotation = 0.0
+        self._system = None
 
     def shrink(self, gray: np.ndarray) -> np.ndarray:
         """The ``small_size`` square copy the flow runs on."""
@@ -189,16 +196,19 @@ class MotionSensor:
 
     def direction(self, small: np.ndarray) -> tuple[Direction, float]:
         """Direction from the previous small frame to ``small``, which becomes the previous one, and the
-        expansion it was decided on (0 for the first frame). :attr:`rotation` is then the image's rotation
-        over the frame (radians, clockwise; :func:`similarity_motion`)."""
+        expansion it was decided on (0 for the first frame)."""
         previous, self._previous = self._previous, small
-        self.rotation = 0.0
+        self._system = None
         if previous is None:
             return Direction.STILL, 0.0
-        e, self.rotation = similarity_motion(self.flow(previous, small), gradient_weights(previous))
-        if not np.isfinite(self.rotation):
-            self.rotation = 0.0
-        return _direction(e, self.dead_band)
+        self._system = _similarity_system(self.flow(previous, small), gradient_weights(previous))
+        return _direction(_expansion(*self._system), self.dead_band)
+
+    @property
+    def rotation(self) -> float:
+        """The image's rotation over the last :meth:`direction` frame (radians, clockwise;
+        :func:`similarity_motion`), 0 for the first frame; solved only when asked for."""
+        return 0.0 if self._system is None else _rotation(*self._system)
 
     def __call__(self, gray: np.ndarray) -> Direction:
         return self.direction(self.shrink(gray))[0]

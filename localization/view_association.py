@@ -72,19 +72,6 @@ DETECTION_RECALL = 0.85
 _MIN_P = 1e-3
 
 
-def _layouts(view_direct: Sequence[Orifice], deeper: dict[str, tuple[Orifice, ...]]) -> list[tuple[Orifice, ...]]:
-    """Every layout of a view: its direct orifices with each choice of children resolved into their own."""
-    expandable = [o.name for o in view_direct if o.name in deeper]
-    out = []
-    for mask in product((False, True), repeat=len(expandable)):
-        expanded = {name for name, e in zip(expandable, mask) if e}
-        layout: list[Orifice] = []
-        for o in view_direct:
-            layout.extend(deeper[o.name] if o.name in expanded else (o,))
-        out.append(tuple(layout))
-    return out
-
-
 class ViewAssociation:
     """Module B under the view model (module docstring); one per stream (it carries the roll).
 
@@ -94,7 +81,6 @@ class ViewAssociation:
     def __init__(self, view_model: ViewModel) -> None:
         self.view_model = view_model
         self.roll = 0.0  # radians, clockwise on the image: the optical flow's rotation summed since reset
-        self._layouts: dict[str, list[tuple[Orifice, ...]]] = {}
 
     def reset(self) -> None:
         self.roll = 0.0
@@ -103,34 +89,24 @@ class ViewAssociation:
         """Add one frame's image rotation (radians, clockwise: :attr:`~localization.flow.MotionSensor.rotation`)."""
         self.roll = math.remainder(self.roll + rotation, 2.0 * math.pi)
 
-    def layouts(self, node: str) -> list[tuple[Orifice, ...]]:
-        """The layouts of ``node``'s view (computed once)."""
-        if node not in self._layouts:
-            view = self.view_model.view(node)
-            self._layouts[node] = _layouts(view.direct, view.deeper)
-        return self._layouts[node]
+    def layouts(self, node: str) -> tuple[tuple[Orifice, ...], ...]:
+        """The layouts of ``node``'s view (:attr:`~localization.view_model.NodeView.layouts`)."""
+        return self.view_model.view(node).layouts
 
     def __call__(
         self, tracks: Sequence[Track], node: str, tree: AirwayTree, frame_size: tuple[int, int] | None = None
     ) -> dict[int, str | None]:
         if self.view_model.tree is not tree:  # labels for another tree file: its own view model
             self.view_model = ViewModel(tree, self.view_model.camera)
-            self._layouts = {}
         if not tracks:
             return {}
         for rule in (hand_over, lambda ts: lone_way_on(ts, node, tree)):
             labels = rule(tracks)
             if labels is not None:
                 return labels
-        size = frame_size if frame_size is not None else (2, 2)
-        active = [t for t in tracks if t.active]
-        # Lost tracks holding a label take part where they were last seen: they still say where their lumen
-        # is, so a new lumen does not take their label, but they neither take nor lose labels cheaply.
-        held = [t for t in tracks if not t.active and t.label is not None]
-        members = active + held
-        points = [complex(*box_offset(t.box, size)) for t in members]
-        allow_new = len(active) >= 2
-        _, labels, _ = best_assignment(
+        members, points = members_and_points(tracks, frame_size)
+        allow_new = sum(t.active for t in members) >= 2
+        _, labels = best_assignment(
             members,
             points,
             self.layouts(node),
@@ -163,6 +139,18 @@ class ViewAssociation:
         return opts
 
 
+def members_and_points(
+    tracks: Sequence[Track], frame_size: tuple[int, int] | None
+) -> tuple[list[Track], list[complex]]:
+    """The tracks that take part in an assignment and their offsets (complex, half-frames; ``frame_size``
+    None: the boxes are in half-frames already, 0 to 2): the active ones, and the lost ones holding a
+    label, where they were last seen (they still say where their lumen is, so a new lumen does not take
+    their label, but they neither take nor lose labels cheaply)."""
+    size = frame_size if frame_size is not None else (2, 2)
+    members = [t for t in tracks if t.active] + [t for t in tracks if not t.active and t.label is not None]
+    return members, [complex(*box_offset(t.box, size)) for t in members]
+
+
 def inherited(members: Sequence[Track], combo: Sequence[tuple[str | None, float]]) -> float:
     """The persistence cost given back where a lost track's label goes to an active track: a lumen
     detected again beside its lost track (too far for the tracker's IoU) is the same lumen, so the
@@ -185,13 +173,12 @@ def best_assignment(
     layouts: Sequence[tuple[Orifice, ...]],
     options: Options,
     roll: float,
-) -> tuple[float, dict[int, str | None], complex | None]:
-    """The least-cost assignment of ``members`` (offsets ``points``) to the orifices of one of ``layouts``:
-    its cost, the label of each member (None: clutter) and the fitted scale-and-roll (None with fewer than
-    two assigned). Exhaustive over each member's ``options``; no orifice takes two members, and a layout that
-    resolves a child into its own orifices counts only when one of them takes a member (otherwise the child
-    is simply out of view, which the layout with it whole already prices)."""
-    best: tuple[float, dict[int, str | None], complex | None] | None = None
+) -> tuple[float, dict[int, str | None]]:
+    """The least-cost assignment of ``members`` (offsets ``points``) to the orifices of one of ``layouts``: its cost
+    and the label of each member (None: clutter). Exhaustive over each member's ``options``; no orifice takes
+    two members, and a layout that resolves a child into its own orifices counts only when one of them takes a
+    member (otherwise the child is simply out of view, which the layout with it whole already prices)."""
+    best: tuple[float, dict[int, str | None]] | None = None
     for layout in layouts:
         names = {o.name: o for o in layout}
         expanded = {o.via for o in layout if o.kind == "deeper"}
@@ -206,20 +193,18 @@ def best_assignment(
             if best is not None and cost >= best[0]:
                 continue
             pairs = [(p, names[c[0]]) for p, c in zip(points, combo) if c[0] is not None]
-            geo, a = geometry_cost(pairs, layout, roll)
-            cost += geo
+            cost += geometry_cost(pairs, layout, roll)
             if best is None or cost < best[0]:
-                best = (cost, {t.id: c[0] for t, c in zip(members, combo)}, a if len(pairs) >= 2 else None)
+                best = (cost, {t.id: c[0] for t, c in zip(members, combo)})
     if best is None:
-        return 0.0, {t.id: None for t in members}, None
+        return 0.0, {t.id: None for t in members}
     return best
 
 
-def geometry_cost(
-    pairs: list[tuple[complex, Orifice]], layout: Sequence[Orifice], roll: float
-) -> tuple[float, complex]:
-    """The cost of the pairs' (offset, orifice) positions and of the layout's visibility, and the fitted
-    scale-and-roll ``a``, under the roll prior ``roll`` (radians, clockwise; module docstring)."""
+def geometry_cost(pairs: list[tuple[complex, Orifice]], layout: Sequence[Orifice], roll: float) -> float:
+    """The cost of the pairs' (offset, orifice) positions, with the scale-and-roll ``a`` and shift ``b``
+    fitted under their priors (the roll prior ``roll``, radians clockwise), and of the layout's visibility
+    (module docstring)."""
     a_prior = cmath.rect(1.0, roll)
     wa = 1.0 / SCALE_SIGMA**2
     wb = 1.0 / SHIFT_SIGMA**2
@@ -240,7 +225,7 @@ def geometry_cost(
         s_w += w
         rhs_a += w * p * q.conjugate()
         rhs_b += w * p
-    # [s_wqq, conj(s_wq)^*] ... solve [[sum w|q|^2 + wa, sum w conj(q)], [sum w q, sum w + wb]] [a, b] = rhs
+    # [[sum w|q|^2 + wa, sum w conj(q)], [sum w q, sum w + wb]] [a, b] = [rhs_a, rhs_b]
     m11, m12, m21, m22 = s_wqq, s_wq.conjugate(), s_wq, s_w
     det = m11 * m22 - m12 * m21
     a = (rhs_a * m22 - m12 * rhs_b) / det
@@ -261,4 +246,4 @@ def geometry_cost(
         z = a * complex(*o.mean) + b
         if abs(z.real) < 1.0 and abs(z.imag) < 1.0:
             cost -= math.log(max(1.0 - o.p_visible * DETECTION_RECALL, _MIN_P))
-    return cost, a
+    return cost

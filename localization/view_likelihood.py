@@ -45,10 +45,10 @@ from localization.view_association import (
     CLUTTER_COST,
     REFINE_COST,
     SWITCH_COST,
-    ViewAssociation,
     best_assignment,
+    members_and_points,
 )
-from localization.view_model import Orifice, ViewModel, box_offset
+from localization.view_model import Orifice, ViewModel
 
 EVIDENCE_FRAMES = 6.0
 """How many frames of steady insertion make one independent observation (a fifth of a second at 30 frames a
@@ -63,12 +63,11 @@ FAR_SIGMA = 0.3
 
 
 class ViewLikelihood:
-    """``P(Z_t | k)`` under the view model (module docstring); stateless but for the cached layouts."""
+    """``P(Z_t | k)`` under the view model (module docstring); stateless."""
 
     def __init__(self, tree: AirwayTree, view_model: ViewModel | None = None) -> None:
         self.tree = tree
         self.view_model = view_model if view_model is not None else ViewModel(tree)
-        self._layouts = ViewAssociation(self.view_model)
         self._far: dict[str, Orifice] = {}
 
     def far_end(self, node: str) -> Orifice:
@@ -85,13 +84,11 @@ class ViewLikelihood:
 
     def costs(self, tracks: Sequence[Track], here: str, frame_size: tuple[int, int], roll: float) -> dict[str, float]:
         """``-log P(Z | k)`` (untempered) for each node one transition from ``here``."""
-        active = [t for t in tracks if t.active]
-        members = active + [t for t in tracks if not t.active and t.label is not None]
-        points = [complex(*box_offset(t.box, frame_size)) for t in members]
-        allow_new = len(active) >= 2
+        members, points = members_and_points(tracks, frame_size)
+        allow_new = sum(t.active for t in members) >= 2
         out = {}
         for k in self.reachable(here):
-            layouts = [*self._layouts.layouts(k), (self.far_end(k),)]
+            layouts = [*self.view_model.view(k).layouts, (self.far_end(k),)]
 
             unfollowed = REFINE_COST if k in self.tree.children(here) else 0.0
 
@@ -120,7 +117,7 @@ class ViewLikelihood:
         if label is None:
             if not t.active:
                 return [(None, 0.0)]
-            return [(None, CLUTTER_COST)] + ([(o.name, 0.0) for o in layout] if allow_new or o_far(layout) else [])
+            return [(None, CLUTTER_COST)] + ([(o.name, 0.0) for o in layout] if allow_new or _far_alone(layout) else [])
         if label in names:
             return [(label, 0.0)] + ([(None, LABEL_ERROR_COST)] if not t.active else [])
         above = [o.name for o in layout if o.kind != "far" and tree.is_ancestor(o.name, label)]
@@ -137,6 +134,6 @@ class ViewLikelihood:
         return opts
 
 
-def o_far(layout: tuple[Orifice, ...]) -> bool:
+def _far_alone(layout: tuple[Orifice, ...]) -> bool:
     """Whether ``layout`` is a far end alone (a lone unlabelled lumen may be it)."""
     return len(layout) == 1 and layout[0].kind == "far"

@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import product
 
 import numpy as np
 
@@ -152,6 +153,17 @@ class NodeView:
     @property
     def all(self) -> tuple[Orifice, ...]:
         return self.direct + tuple(o for group in self.deeper.values() for o in group)
+
+    @cached_property
+    def layouts(self) -> tuple[tuple[Orifice, ...], ...]:
+        """Every *layout* of the view: the direct orifices with each choice of children resolved into their
+        own (a child seen as one lumen hides its orifices; resolved, it is no longer one lumen)."""
+        expandable = [o.name for o in self.direct if o.name in self.deeper]
+        out = []
+        for mask in product((False, True), repeat=len(expandable)):
+            expanded = {name for name, e in zip(expandable, mask) if e}
+            out.append(tuple(g for o in self.direct for g in (self.deeper[o.name] if o.name in expanded else (o,))))
+        return tuple(out)
 
 
 def _frame_along(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
