@@ -26,9 +26,10 @@ from benchmarks.cli import benchmark_parser
 from bronchosim.cli import InputError, entry
 from bronchosim.outputs import check_output_file, provenance, write_json
 from localization.association import label_positions
-from localization.sequences import find_sequences
+from localization.sequences import find_sequences, load_recording
 from localization.tree import AirwayTree
-from localization.view_model import ViewModel
+from localization.types import Box
+from localization.view_model import ViewModel, box_offset
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ("data/sim/train", "data/val/validation", "data/ct/train", "data/ct/validation")
@@ -36,27 +37,19 @@ DEFAULT_DATA = ("data/sim/train", "data/val/validation", "data/ct/train", "data/
 
 def _pairs(folder: Path, tree: AirwayTree) -> list[tuple[str, str, str, complex]]:
     """(node, orifice a, orifice b, observed vector b - a in half-frames) for every ground-truth pair."""
-    frames = json.loads((folder / "lumens.json").read_text())["frames"]
-    labels = {}
-    for line in (folder / "labels.csv").read_text().splitlines()[1:]:
-        i, node = line.split(",")
-        labels[int(i)] = node
-    meta = json.loads((folder / "meta.json").read_text()) if (folder / "meta.json").exists() else {}
-    w, h = meta.get("image_size", [256, 256]) if isinstance(meta.get("image_size"), list) else (256, 256)
+    recording = load_recording(folder, tree)
+    labels = dict(zip(recording.frame_indices, recording.labels))
+    size = tuple((recording.meta or {}).get("image_size", (256, 256)))  # square frames: (width, height)
     out = []
-    for entry_ in frames:
+    for entry_ in json.loads((folder / "lumens.json").read_text())["frames"]:  # with each lumen's branch
         node = labels[entry_["frame"]]
         seen: dict[str, complex] = {}
         for lumen in entry_["lumens"]:
-            try:
-                tree.branch(lumen["branch"])
-            except KeyError:  # an imported airway's unnamed branch
+            if lumen["branch"] not in tree.branches:  # an imported airway's unnamed branch
                 continue
             orifice = tree.child_toward(node, lumen["branch"])
-            if orifice is None or orifice in seen:
-                continue
-            x0, y0, x1, y1 = lumen["box"]
-            seen[orifice] = complex((x0 + x1) / w - 1.0, (y0 + y1) / h - 1.0)
+            if orifice is not None and orifice not in seen:
+                seen[orifice] = complex(*box_offset(Box(*lumen["box"]), size))
         names = sorted(seen)
         for i, a in enumerate(names):
             for b in names[i + 1 :]:
