@@ -105,6 +105,7 @@ from itertools import combinations, permutations
 
 from localization.tree import AirwayTree
 from localization.types import Box, Track
+from localization.view_model import box_offset
 
 # Segmental branches leaving their parent more steeply than this open on the side wall and show as a
 # lumen only when the tip turns to them: RB6 and LB6 (70 deg) are not in view looking down BI and LMB,
@@ -214,9 +215,7 @@ def side_openings(tree: AirwayTree, node: str) -> tuple[str, ...]:
 def at_side_opening(box: Box, node: str, tree: AirwayTree, frame_size: tuple[int, int]) -> bool:
     """Whether ``box`` (pixels of a ``frame_size`` = (width, height) frame) lies where one of ``node``'s
     side openings shows (see SIDE_OPENING_MAX_ANGLE_DEG; nominal directions, the scope upright)."""
-    width, height = frame_size
-    x, y = box.center
-    ox, oy = (2.0 * x - width) / width, (2.0 * y - height) / height
+    ox, oy = box_offset(box, frame_size)
     r = math.hypot(ox, oy)
     if r < SIDE_OPENING_MIN_OFFSET:
         return False
