@@ -142,6 +142,8 @@ class Replay:
         for seq in seqs:
             if truth:
                 check_truth(seq.name, seq.lumens, seq.indices)
+            if hasattr(detector, "reset"):  # each sequence is its own stream, as after the pipeline's reset
+                detector.reset()
             dis = DISFlow()
             prev = None
             replay.boxes[seq.name], replay.flows[seq.name] = [], []

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from localization import tuning
+from localization.detection import LumenDetector
 from localization.detectors import GroundTruthBoxes
 from localization.sequences import write_recording
 from localization.synthetic import CARINA, synthetic_frame, warp, warp_box
@@ -35,6 +36,18 @@ def test_the_truth_detector_replays_each_frames_ground_truth_boxes(training):
         expected = [(list(seq.lumens[i]), list(seq.lumens[i])) for i in seq.indices]
         assert replay.boxes[seq.name] == expected  # this frame's boxes, not the previous frame's
         assert len(replay.flows[seq.name]) == len(seq.frames) - 1
+
+
+def test_each_replayed_sequence_finds_its_own_field_of_view(tmp_path):
+    # Two sequences behind an octagonal mask: the detector's field of view is a stream's state, so the
+    # second sequence estimates its own instead of inheriting the first one's.
+    seqs = []
+    for k in range(2):
+        frames = [synthetic_frame(mask="octagon", seed=k, noise_seed=i)[0] for i in range(3)]
+        seqs.append(write_recording(tmp_path / f"seq{k}", frames, ["TRA"] * 3, None, {"split": "train"}))
+    detector = LumenDetector()
+    tuning.Replay.record(tuning.load_sequences(seqs), detector)
+    assert detector.fov_tracker.estimates == 2
 
 
 def test_the_localizer_stage_runs_its_grid_alone_on_another_detector(training):
