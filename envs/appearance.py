@@ -21,19 +21,23 @@ factors change the MuJoCo model once per episode (at ``reset``), the others post
 Level ``realistic`` makes frames whose statistics match real ones (``benchmarks.realism`` measures how
 well a classifier tells them apart): broader ranges of the factors above (broad specular lobes, paler
 and yellower mucosa with fewer vessels outside the trachea, more bubbles, mask shapes of MASK_SHAPES in
-black or dark grey) and five factors only it has:
+black or dark grey) and six factors only it has:
 
 | factor       | when      | what changes                                                                  |
 |--------------|-----------|-------------------------------------------------------------------------------|
-| colour       | frame     | video processor: edge enhancement, white balance, saturation, tone curve, black level |
+| colour       | frame     | glare, sensor clip; sharpening, white balance, saturation, tone, contrast, black level |
 | instrument   | episode + frame | a forceps or needle sheath entering from one side, fixed in the image    |
 | strands      | episode + frame | out-of-focus mucus strands on the lens                                   |
 | compression  | frame     | JPEG artefacts of recorded or streamed video                                   |
 | overlay      | frame     | text, a running timestamp, icons, a scale bar, sometimes a coloured frame        |
+| resolution   | frame     | a sensor of fewer pixels than the frame, scaled up by the processor (softer detail) |
+
+The processor's saturation spares near-neutral pixels and pixels with two channels clipped, so white
+sheaths and glints stay white (with the white balance's faint tint) while the wall turns red.
 
 Frame processing follows the light path: highlights (scene), blur (during the exposure), instrument and
 strands (in front of the lens), distortion and vignetting (optics), exposure gain, colour and noise
-(sensor and processor), quantization, mask, overlay and compression (video processor). The old levels
+(sensor and processor), resolution, quantization, mask, overlay and compression (video processor). The old levels
 never draw or apply what only ``realistic`` has, so ``none``, ``mild`` and ``strong`` frames and draws are
 as they are without it.
 
@@ -75,7 +79,8 @@ if TYPE_CHECKING:
     from envs.breathing import Breathing
 
 FACTORS = ("light", "mucosa", "specular", "mucus", "blur", "distortion", "vignetting", "exposure", "noise", "mask")
-REALISTIC_FACTORS = ("colour", "instrument", "strands", "compression", "overlay")  # only level realistic has them
+# Only level realistic has these.
+REALISTIC_FACTORS = ("colour", "instrument", "strands", "compression", "overlay", "resolution")
 ALL_FACTORS = FACTORS + REALISTIC_FACTORS
 LEVEL_NAMES = ("none", "mild", "strong", "realistic")
 MASK_SHAPES = ("crop", "round", "octagon", "cut_rect", "letterbox")  # the shapes level realistic draws
@@ -192,10 +197,13 @@ LEVELS: dict[str, LevelParams] = {
 }
 
 
-# Level realistic: ranges chosen by looking at the statistics of the nine real frames of
+# Level realistic: its ranges are chosen against the statistics of the nine real frames shipped in
 # ../shared/data/real_frames (hue-saturation and brightness histograms, gradient statistics, valid-region share;
-# ``benchmarks.realism``) and at the frames themselves: in-vivo video (saturated red, bright, round mask,
-# an instrument) and phantom / in-vivo crops (pale pink, no mask, soft). Its extra factors are in REALISTIC.
+# ``benchmarks.realism``: the classifier's weights and each real frame's nearest simulated frame) and against
+# the frames themselves: in-vivo video (saturated red, bright, round mask, a white instrument, blood) and
+# phantom / in-vivo crops (pale pink, mauve or beige, no mask, soft). No other real frames are used; the
+# ranges are kept wider than those nine frames span, so that other scopes fall inside them. Its extra
+# factors are in REALISTIC.
 LEVELS["realistic"] = LevelParams(
     light_gain=(0.6, 1.5),
     falloff_gain=(0.5, 2.0),
@@ -217,7 +225,7 @@ LEVELS["realistic"] = LevelParams(
     exposure_rate=0.3,
     shot=(0.03, 0.15),
     read=(0.5, 3.0),
-    mask_diameter=(0.75, 1.05),  # round masks; 0.79 gives the in-vivo videos' valid share of 0.49
+    mask_diameter=(0.7, 1.0),  # round masks: valid share 0.38-0.79 (the in-vivo videos show 0.49)
     octagon=0.0,  # unused: REALISTIC.mask_shapes picks the shape
     octagon_cut=(0.12, 0.25),
 )
@@ -227,9 +235,10 @@ LEVELS["realistic"] = LevelParams(
 class Profile:
     """A kind of scope video: the draws of level ``realistic`` that go together in real frames.
 
-    Real frames come as processor video (a mask, strongly saturated red-orange, bright, often an instrument)
-    or as cropped frames (no mask, pale pink to mauve, softer); saturated magenta, the middle ground of
-    independent draws, is in neither.
+    Real frames come as processor video (a mask, strongly saturated red-orange, bright to over-exposed,
+    sharpened, often a white instrument) or as cropped frames (no mask, pale pink, mauve or beige, soft,
+    flat contrast, lifted and cool shadows); saturated magenta, the middle ground of independent draws, is
+    in neither.
     """
 
     weight: float
@@ -240,6 +249,9 @@ class Profile:
     blue: tuple[float, float]  # blue's white-balance gain relative to green's (above 1: pinker, mauve)
     sharpen: tuple[float, float]  # edge enhancement: unsharp-mask amount, sigma 1.5 px at 256 px
     instrument: float  # probability of an instrument
+    resolution: tuple[float, float]  # sensor pixels per frame pixel (log-uniform; 1: the sensor fills the frame)
+    lift: tuple[float, float]  # black-level lift, grey levels (veiling glare and the processor's pedestal)
+    contrast: tuple[float, float]  # the processor's contrast: slope of the tone curve about the frame's mean
 
 
 @dataclass(frozen=True)
@@ -261,11 +273,15 @@ class RealisticParams:
     letterbox_bar: tuple[float, float]
     mask_black: float
     mask_grey: tuple[float, float]
-    # Colour: red and green white-balance gains (blue's is the profile's, relative to green's), and the
-    # black-level lift (grey levels; veiling glare and the processor's pedestal keep deep lumens off zero).
+    # Colour: red and green white-balance gains (blue's is the profile's, relative to green's).
     red: tuple[float, float]
     green: tuple[float, float]
-    lift: tuple[float, float]
+    # The black level's colour (red, green, blue gains of the lift): per-channel offsets and the light's blue
+    # scatter give the deep lumens and shadows of many scopes a blue to purple cast.
+    lift_tint: tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+    # Veiling glare: light scattered in the lens and the window spreads a fraction of the frame's mean colour
+    # over the whole image, so deep lumens show the wall's dim colour rather than black.
+    glare: tuple[float, float]
     # Instrument (forceps or needle sheath out of the working channel, fixed in the image as the channel is):
     # shaft width at the frame edge and tip distance from the centre (frame widths), grey level before
     # exposure (close to the light: near white), coil-stripe contrast.
@@ -273,6 +289,10 @@ class RealisticParams:
     instrument_reach: tuple[float, float]
     instrument_grey: tuple[float, float]
     instrument_coil: tuple[float, float]
+    # Sheath colour before the processor: green's and blue's gains relative to red's (white, translucent and
+    # blue polymer sheaths; the processor's cast and saturation then act on it as on the wall).
+    instrument_green: tuple[float, float]
+    instrument_blue: tuple[float, float]
     # Mucus strands on the lens (soft, translucent, lit by the tip light): count, width (frame widths), opacity.
     strands: tuple[int, int]
     strand_width: tuple[float, float]
@@ -285,29 +305,35 @@ class RealisticParams:
 
 
 REALISTIC = RealisticParams(
-    pale=(0.0, 0.5),
+    pale=(0.0, 0.7),
     vessel_fade_trachea=(0.0, 0.5),
     vessel_fade_bronchi=(0.4, 0.95),
     profiles={
         "video": Profile(
             weight=0.5,
             mask_shapes=(0.0, 0.55, 0.15, 0.15, 0.15),
-            saturation=(1.2, 3.5),
+            saturation=(1.5, 8.0),
             gamma=(0.55, 1.0),
-            brightness=(1.0, 1.4),
-            blue=(0.8, 0.98),
-            sharpen=(0.3, 1.5),
+            brightness=(1.2, 2.5),  # often over-exposed: the red channel clips
+            blue=(0.8, 1.15),
+            sharpen=(1.0, 4.0),
             instrument=0.6,
+            resolution=(0.6, 1.0),
+            lift=(0.0, 15.0),  # processor video keeps saturated red nearly pure: green and blue stay low
+            contrast=(0.8, 1.2),
         ),
         "crop": Profile(
             weight=0.5,
-            mask_shapes=(0.85, 0.05, 0.05, 0.05, 0.0),
+            mask_shapes=(0.7, 0.1, 0.1, 0.1, 0.0),
             saturation=(0.6, 1.6),
             gamma=(0.85, 1.25),
-            brightness=(0.6, 0.95),
-            blue=(1.1, 1.6),
+            brightness=(0.55, 0.9),
+            blue=(0.85, 1.6),
             sharpen=(0.0, 0.6),
             instrument=0.15,
+            resolution=(0.35, 1.0),
+            lift=(0.0, 40.0),
+            contrast=(0.4, 0.9),  # soft, flat crops: phantoms and low-contrast recordings
         ),
     },
     rect_size=(0.8, 1.0),
@@ -317,11 +343,14 @@ REALISTIC = RealisticParams(
     mask_grey=(3.0, 25.0),
     red=(0.95, 1.1),
     green=(0.8, 1.05),
-    lift=(0.0, 30.0),
+    lift_tint=((0.5, 1.05), (0.6, 1.0), (0.9, 1.5)),
+    glare=(0.0, 0.3),
     instrument_width=(0.15, 0.35),
     instrument_reach=(0.0, 0.3),
     instrument_grey=(200.0, 255.0),
     instrument_coil=(0.0, 0.35),
+    instrument_green=(0.92, 1.0),
+    instrument_blue=(0.95, 1.12),
     strands=(0, 2),
     strand_width=(0.006, 0.025),
     strand_alpha=(0.1, 0.35),
@@ -356,6 +385,7 @@ class AppearanceConfig:
     strands: bool = True
     compression: bool = True
     overlay: bool = True
+    resolution: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -459,10 +489,14 @@ class RealisticDraw:
     gamma: float = 1.0
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
     lift: float = 0.0
+    contrast: float = 1.0
+    lift_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # the black level's red, green, blue
+    glare: float = 0.0
     sharpen: float = 0.0
-    instrument: dict[str, float] | None = None  # angle (rad, image x right, y up), skew, width, reach, grey, coil
+    instrument: dict[str, Any] | None = None  # angle (rad, image x right, y up), skew, width, reach, grey, coil, tint
     strands: list[dict[str, Any]] | None = None
     jpeg_quality: int | None = None
+    resolution: float = 1.0  # sensor pixels per frame pixel
     overlay: list[str] | None = None
     overlay_colour: tuple[int, int, int] = (255, 255, 255)
     overlay_text: list[str] | None = None
@@ -693,7 +727,10 @@ class Appearance:
             red, green = _uniform(rng, q.red), _uniform(rng, q.green)
             blue, gain = _uniform(rng, prof.blue), _uniform(rng, prof.brightness)
             x.white_balance = (red * gain, green * gain, green * blue * gain)  # channel gains, brightness included
-            x.lift, x.sharpen = _uniform(rng, q.lift), _uniform(rng, prof.sharpen)
+            x.lift, x.sharpen = _uniform(rng, prof.lift), _uniform(rng, prof.sharpen)
+            x.glare = _uniform(rng, q.glare)
+            x.lift_tint = tuple(_uniform(rng, b) for b in q.lift_tint)
+            x.contrast = _uniform(rng, prof.contrast)
         if "instrument" in on and rng.uniform() < prof.instrument:
             x.instrument = {
                 "angle": float(rng.uniform(-np.pi, np.pi)),
@@ -702,6 +739,7 @@ class Appearance:
                 "reach": _uniform(rng, q.instrument_reach),
                 "grey": _uniform(rng, q.instrument_grey),
                 "coil": _uniform(rng, q.instrument_coil),
+                "tint": (1.0, _uniform(rng, q.instrument_green), _uniform(rng, q.instrument_blue)),
             }
         if "strands" in on:
             x.strands = [
@@ -712,6 +750,8 @@ class Appearance:
                 }
                 for _ in range(int(rng.integers(q.strands[0], q.strands[1] + 1)))
             ]
+        if "resolution" in on:
+            x.resolution = float(np.exp(rng.uniform(*np.log(prof.resolution))))
         if "compression" in on and rng.uniform() < q.jpeg:
             x.jpeg_quality = int(rng.integers(q.jpeg_quality[0], q.jpeg_quality[1] + 1))
         if "overlay" in on:
@@ -757,7 +797,11 @@ class Appearance:
         if self.extra is not None:
             x = self.xdraw
             if x.instrument is not None:
-                self._instrument = instrument_layer(h, w, **x.instrument)
+                # The processor is white-balanced on white: the sheath shows its own tint, whatever the
+                # cast the white balance gives the wall.
+                wb = np.asarray(x.white_balance)
+                tint = np.asarray(x.instrument.get("tint", (1.0, 0.98, 1.0))) * wb.max() / wb
+                self._instrument = instrument_layer(h, w, **{**x.instrument, "tint": tuple(tint)})
             if x.strands:
                 self._strands = strand_layer(h, w, x.strands)
         self._maps_for = (h, w)
@@ -888,6 +932,12 @@ class Appearance:
     def _finish_realistic(self, img: np.ndarray) -> np.ndarray:
         """Level ``realistic``'s video processor: mask of its grey level, overlay, then compression."""
         x = self.xdraw
+        if x.resolution < 1.0:  # a sensor of fewer pixels than the frame, scaled up by the processor
+            h, w = img.shape[:2]
+            small = (max(2, round(w * x.resolution)), max(2, round(h * x.resolution)))
+            img = cv2.resize(
+                cv2.resize(img, small, interpolation=cv2.INTER_AREA), (w, h), interpolation=cv2.INTER_LINEAR
+            )
         if self._mask is not None:
             img = img * self._mask + np.float32(x.mask_grey) * (1.0 - self._mask)
         out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
@@ -999,34 +1049,67 @@ def _fade_vessels(img: np.ndarray, fade: float) -> np.ndarray:
     return img - fade * np.minimum(img - smooth, 0.0)
 
 
+def _channel_extremes(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's largest and smallest channel of a float32 (h, w, 3) image, (h, w) each."""
+    r, g, b = cv2.split(img)
+    return cv2.max(cv2.max(r, g), b), cv2.min(cv2.min(r, g), b)
+
+
 def _colour(img: np.ndarray, x: RealisticDraw) -> np.ndarray:
     """The video processor's edge enhancement, white balance, saturation, tone curve and black level.
 
     Saturation scales each pixel's distance from its brightest channel (HSV's S at constant V), so it
     changes colour without changing brightness, which the exposure and the tone curve set.
     """
+    if x.glare > 0.0:
+        img = img + np.float32(x.glare) * img.reshape(-1, 3).mean(axis=0)
+    wb = np.asarray(x.white_balance, np.float32)
+    # The largest channel gain acts before the sensor's clip, the white balance after it: bright sheaths
+    # and glints clip to white and then take the white balance's faint tint, as in real processor video.
+    img = np.minimum(img * wb.max(), np.float32(255.0))
+    # Where two channels clipped the hue is lost: the processor does not saturate such highlights. (Channel
+    # extremes by OpenCV on the split channels: numpy's reductions over a last axis of 3 cost three times more.)
+    top, bot = _channel_extremes(img)
+    mid = cv2.split(img)
+    clipped = np.clip((mid[0] + mid[1] + mid[2] - top - bot - np.float32(225.0)) * np.float32(1.0 / 30.0), 0.0, 1.0)
     if x.sharpen > 0.0:
         sigma = 1.5 * img.shape[0] / 256.0
         img = cv2.addWeighted(img, 1.0 + x.sharpen, cv2.GaussianBlur(img, (0, 0), sigma), -x.sharpen, 0.0)
-    img = img * np.asarray(x.white_balance, np.float32)
-    top = img.max(axis=2, keepdims=True)
-    img = np.maximum(top - np.float32(x.saturation) * (top - img), 0.0)
+    img = img * (wb / wb.max())
+    if x.saturation != 1.0:  # near-neutral (white sheaths) and clipped pixels keep their gain near 1
+        top, bot = _channel_extremes(img)
+        k = np.clip(((top - bot) / np.maximum(top, np.float32(1.0)) - np.float32(0.05)) * np.float32(4.0), 0.0, 1.0)
+        smooth = k * k * (np.float32(3.0) - np.float32(2.0) * k) * (np.float32(1.0) - clipped)
+        gain = (np.float32(1.0) + np.float32(x.saturation - 1.0) * smooth)[..., None]
+        img = np.maximum(top[..., None] - gain * (top[..., None] - img), np.float32(0.0))
     if x.gamma != 1.0:
         img = np.float32(255.0) * cv2.pow(img * np.float32(1.0 / 255.0), x.gamma)
+    if x.contrast != 1.0:
+        mean = img.reshape(-1, 3).mean(axis=0)
+        img = mean + np.float32(x.contrast) * (img - mean)
     if x.lift > 0.0:
-        img = np.float32(x.lift) + img * np.float32(1.0 - x.lift / 255.0)
+        img = np.float32(x.lift) * np.asarray(x.lift_tint, np.float32) + img * np.float32(1.0 - x.lift / 255.0)
     return img
 
 
 def instrument_layer(
-    h: int, w: int, *, angle: float, skew: float, width: float, reach: float, grey: float, coil: float
+    h: int,
+    w: int,
+    *,
+    angle: float,
+    skew: float,
+    width: float,
+    reach: float,
+    grey: float,
+    coil: float,
+    tint: tuple[float, float, float] = (1.0, 0.98, 1.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """An instrument entering from the frame's edge toward its centre: (colour (h, w, 3), coverage (h, w, 1)).
 
     The shaft comes from the working channel beside the lens, so it enters from the side at ``angle`` (image
     x right, y up), its axis turned by ``skew``, ``width`` (frame widths) wide at the edge and narrowing with
     distance, its tip ``reach`` frame widths from the centre. Shaded as a lit cylinder with a specular
-    stripe, coil ridges of contrast ``coil`` and a dark metal tip.
+    stripe, coil ridges of contrast ``coil`` and a dark metal tip; ``tint`` is its colour (red, green, blue gains).
     """
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
@@ -1050,7 +1133,7 @@ def instrument_layer(
     period = max(2.0, 0.12 * width * w)
     lum *= 1.0 - coil * (0.5 + 0.5 * np.cos(2.0 * np.pi * s / period * (1.0 + 0.8 * s / length)))
     lum = np.where(s > length - 0.6 * half_tip, lum * 0.35, lum)  # metal tip
-    colour = lum[..., None] * np.array([1.0, 0.98, 1.0], np.float32)
+    colour = lum[..., None] * np.asarray(tint, np.float32)
     return colour.astype(np.float32), alpha.astype(np.float32)[..., None]
 
 

@@ -12,7 +12,16 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from envs.appearance import ALL_FACTORS, MASK_SHAPES, REALISTIC_FACTORS, AppearanceConfig, appearance_arg, mask_image
+from envs.appearance import (
+    ALL_FACTORS,
+    MASK_SHAPES,
+    REALISTIC_FACTORS,
+    AppearanceConfig,
+    RealisticDraw,
+    _colour,
+    appearance_arg,
+    mask_image,
+)
 from envs.bronchoscopy_env import BronchoscopyEnv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +58,7 @@ PRESENT = {
     "strands": lambda a: bool(a.xdraw.strands),
     "compression": lambda a: a.xdraw.jpeg_quality is not None,
     "overlay": lambda a: bool(a.xdraw.overlay) and "text" in a.xdraw.overlay,
+    "resolution": lambda a: a.xdraw.resolution < 0.8,
 }
 
 
@@ -87,7 +97,11 @@ def test_each_realistic_factor_alone_changes_the_frame(factor: str) -> None:
         assert (diff[36:50, 16:48] == 0).all() and diff[:32].max() > 20
     env.close()
     off = AppearanceConfig("realistic", **{factor: False})
-    assert factor not in off.factors and factor not in off.to_json()["factors"] and len(off.factors) == 14
+    assert (
+        factor not in off.factors
+        and factor not in off.to_json()["factors"]
+        and len(off.factors) == len(ALL_FACTORS) - 1
+    )
 
 
 def test_realistic_mucosa_is_paler_with_fewer_vessels() -> None:
@@ -104,6 +118,27 @@ def test_realistic_mucosa_is_paler_with_fewer_vessels() -> None:
     assert (tex[..., 1] / tex[..., 0]).mean() > (nominal[..., 1] / nominal[..., 0]).mean()  # less red
     assert tex.std(axis=(0, 1)).mean() < nominal.std(axis=(0, 1)).mean()  # vessels faded
     env.close()
+
+
+def test_processor_saturates_the_wall_but_keeps_whites_white() -> None:
+    """Strong saturation turns a reddish wall red but leaves a near-white sheath and a clipped glint near
+    neutral (a glint with two channels clipped is not pushed to yellow), and the tinted black level lifts
+    a black lumen to a dim cool colour."""
+    img = np.zeros((8, 8, 3), np.float32)
+    img[0] = (180.0, 110.0, 100.0)  # wall
+    img[1] = (230.0, 226.0, 228.0)  # white sheath, not clipped
+    img[2] = (400.0, 390.0, 300.0)  # glint: red and green clip, blue nearly
+    x = RealisticDraw(saturation=4.0, white_balance=(1.0, 0.95, 0.9), lift=20.0, lift_tint=(0.8, 0.8, 1.4))
+    out = _colour(img, x)
+
+    def sat(p: np.ndarray) -> float:
+        return float((p.max() - p.min()) / p.max())
+
+    assert sat(out[0, 0]) > 0.8 and sat(img[0, 0]) < 0.5  # the wall: saturated
+    assert sat(out[1, 0]) < 0.2  # the sheath: near-white (linear saturation x4 would give 0.43)
+    assert sat(out[2, 0]) < 0.15 and out[2, 0].min() > 220  # the glint: near-white, not yellow
+    lumen = out[7, 7]
+    assert 10 < lumen.max() < 40 and lumen[2] > lumen[0] and lumen[2] > lumen[1]  # dim and cool, not black
 
 
 @pytest.mark.parametrize("shape", MASK_SHAPES)
