@@ -165,7 +165,10 @@ class LumenCountMemory:
     counts as a rise from one). A run ends when the count drops below two or :meth:`end_events` is
     called. The retraction is the running sum of minus the expansion, floored at zero, so that advancing
     again cancels it and the pauses and single backward frames of steering add up to nothing; it
-    restarts at :meth:`end_events`.
+    restarts at :meth:`end_events`. Only frames with an active lumen add to it: without one the tip faces
+    the wall, so near that its texture's expansion measures how near the wall is, not travel along the
+    airway (backing a few millimetres off a wall doubles its distance and would read as backing out of
+    the branch).
     """
 
     def __init__(self) -> None:
@@ -194,9 +197,9 @@ class LumenCountMemory:
         """This frame's observation; ``expansion`` from the flow (None: none), ``frame_size`` the
         frame's (width, height) in pixels (None: offsets unknown), ``roll`` module B's, ``carried`` the
         tracks with the labels they carried into this frame, before module B (default ``tracks``)."""
-        if expansion is not None and np.isfinite(expansion):
-            self._retraction = max(0.0, self._retraction - expansion)
         active = [t for t in tracks if t.active]
+        if expansion is not None and np.isfinite(expansion) and active:
+            self._retraction = max(0.0, self._retraction - expansion)
         n = len(active)
         if n >= 2:
             if self._last_nonzero == 1:

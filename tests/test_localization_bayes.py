@@ -330,6 +330,23 @@ def test_lumen_count_memory_measures_retraction_from_the_deepest_point():
     assert m.observe([track(0)], 0.0).retraction == 0.0
 
 
+def test_backing_off_a_wall_with_no_lumen_in_view_is_not_a_retraction(tree):
+    # Tip against the wall: the expansion of its texture says how near the wall is, not how far the tip
+    # travelled, so frames with no active lumen leave the retraction where it was.
+    m = LumenCountMemory()
+    m.observe([track(0)], -0.25)
+    lost = [Track(id=0, box=Box(100, 100, 140, 140), label=None, active=False, n_lost=2)]
+    for frames in ([], lost):
+        assert m.observe(frames, -0.5).retraction == pytest.approx(0.25)
+        assert m.observe(frames, 0.5).retraction == pytest.approx(0.25)
+    f = TopologicalFilter(tree, retract_run=1.0)
+    f.reset("RMB")
+    for _ in range(60):  # backing off blind, four times the rule's retraction
+        f.commit(f.propose(f.observe([], -0.07), BWD, -0.07))
+    assert f.node == "RMB"
+    assert "TRA" in retract(f, 40)  # the same retraction looking down the branch does move it
+
+
 def retract(f: TopologicalFilter, frames: int, expansion: float = -0.05) -> list[str]:
     """Steady retraction looking down a tube (one unlabelled lumen): the node after each frame."""
     out = []
