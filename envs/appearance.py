@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -800,7 +801,7 @@ class Appearance:
                 # The processor is white-balanced on white: the sheath shows its own tint, whatever the
                 # cast the white balance gives the wall.
                 wb = np.asarray(x.white_balance)
-                tint = np.asarray(x.instrument.get("tint", (1.0, 0.98, 1.0))) * wb.max() / wb
+                tint = np.asarray(x.instrument["tint"]) * wb.max() / wb
                 self._instrument = instrument_layer(h, w, **{**x.instrument, "tint": tuple(tint)})
             if x.strands:
                 self._strands = strand_layer(h, w, x.strands)
@@ -1049,9 +1050,9 @@ def _fade_vessels(img: np.ndarray, fade: float) -> np.ndarray:
     return img - fade * np.minimum(img - smooth, 0.0)
 
 
-def _channel_extremes(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each pixel's largest and smallest channel of a float32 (h, w, 3) image, (h, w) each."""
-    r, g, b = cv2.split(img)
+def _channel_extremes(channels: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's largest and smallest channel, from the (h, w) channels ``cv2.split`` gives of an image."""
+    r, g, b = channels
     return cv2.max(cv2.max(r, g), b), cv2.min(cv2.min(r, g), b)
 
 
@@ -1069,15 +1070,16 @@ def _colour(img: np.ndarray, x: RealisticDraw) -> np.ndarray:
     img = np.minimum(img * wb.max(), np.float32(255.0))
     # Where two channels clipped the hue is lost: the processor does not saturate such highlights. (Channel
     # extremes by OpenCV on the split channels: numpy's reductions over a last axis of 3 cost three times more.)
-    top, bot = _channel_extremes(img)
-    mid = cv2.split(img)
-    clipped = np.clip((mid[0] + mid[1] + mid[2] - top - bot - np.float32(225.0)) * np.float32(1.0 / 30.0), 0.0, 1.0)
+    channels = cv2.split(img)
+    top, bot = _channel_extremes(channels)
+    mid = channels[0] + channels[1] + channels[2] - top - bot
+    clipped = np.clip((mid - np.float32(225.0)) * np.float32(1.0 / 30.0), 0.0, 1.0)
     if x.sharpen > 0.0:
         sigma = 1.5 * img.shape[0] / 256.0
         img = cv2.addWeighted(img, 1.0 + x.sharpen, cv2.GaussianBlur(img, (0, 0), sigma), -x.sharpen, 0.0)
     img = img * (wb / wb.max())
     if x.saturation != 1.0:  # near-neutral (white sheaths) and clipped pixels keep their gain near 1
-        top, bot = _channel_extremes(img)
+        top, bot = _channel_extremes(cv2.split(img))
         k = np.clip(((top - bot) / np.maximum(top, np.float32(1.0)) - np.float32(0.05)) * np.float32(4.0), 0.0, 1.0)
         smooth = k * k * (np.float32(3.0) - np.float32(2.0) * k) * (np.float32(1.0) - clipped)
         gain = (np.float32(1.0) + np.float32(x.saturation - 1.0) * smooth)[..., None]
