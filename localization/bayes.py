@@ -46,8 +46,9 @@ other node (:meth:`TopologicalFilter.target`):
   flickers, and those sum to well under 0.1, whereas a real retraction passes 0.1 (the wall ahead 10 %
   further) within a few frames.
 * **Backed out**, backward: the scope has pulled back ``retract_run`` from the deepest point it reached
-  since the location last changed (:attr:`Observation.retraction`: minus the flow's expansion summed,
-  floored at zero, i.e. the log of how much further the wall ahead is than it was from there). Target =
+  since the location last changed (:attr:`Observation.retraction`: minus the flow's expansion summed over
+  the frames that show a lumen, floored at zero, i.e. the log of how much further the wall ahead is than
+  it was from there; :class:`LumenCountMemory` says why frames without one are left out). Target =
   parent of S_{t-1}, ``miss_backward``. The rise rule needs the parent's branching point to come into view
   as a rise from one lumen; a retraction with one lumen in view all the way (the branch's far end
   receding, the policy backing out of a branch it believes is a wrong turn) would otherwise never move
