@@ -497,12 +497,14 @@ def throughput(res: Results) -> list[str]:
     c, m = d["config"], d["machine"]
     rates, split = [], []
     for r in d["runs"]:
-        ratio = r["ratio_to_one"]
+        ratio, to_local = r["ratio_to_one"], r.get("ratio_to_local")
         rates.append(
             [
                 str(r["workers"]),
+                r["backend"],
                 f"{r['steps_per_s']:.1f}",
                 "–" if ratio is None else f"{ratio:.2f}",
+                "–" if to_local is None else f"{to_local:.2f}",
                 f"{r['per_worker_steps_per_s']:.1f}",
                 f"{r['per_worker_steps_per_cpu_s']:.1f}",
                 f"{r['cpu_share_min']:.2f}",
@@ -510,10 +512,11 @@ def throughput(res: Results) -> list[str]:
         )
         step_ms = [sum(w["parts_ms_per_step"].values()) for w in r["per_worker"]]
         split.append(
-            [str(r["workers"]), ms(sum(step_ms) / len(step_ms))]
+            [str(r["workers"]), r["backend"], ms(sum(step_ms) / len(step_ms))]
             + [pct(r["shares"][p]) for p in ("physics", "render", "localizer", "policy", "rest")]
         )
-    two = next((r for r in d["runs"] if r["workers"] == 2), None)
+    two = next((r for r in d["runs"] if r["workers"] == 2 and r["backend"] != "ray"), None)
+    on_ray = [r for r in d["runs"] if r["backend"] == "ray"]
     shared = (
         f" The cores were shared with other processes (load average {m['loadavg'][0]:.1f} before the run; a "
         "worker's CPU time below 90 % of its wall time): the wall-clock rates and ratios are pessimistic, "
@@ -527,26 +530,36 @@ def throughput(res: Results) -> list[str]:
         if two is not None and two["ratio_to_one"] is not None
         else ""
     )
+    if on_ray:
+        worst = min(r["ratio_to_local"] for r in on_ray)
+        target += (
+            f" Ray actors on this machine (`--ray-address {c['ray_address']}`, the actors started before the timed "
+            f"part) against local processes of as many workers: at least {worst:.2f}x; target within 10 % "
+            f"({'met' if worst >= 0.9 else 'not met'})."
+        )
     lines = [
         "## Throughput",
         "",
         f"`python -m benchmarks.throughput`: closed-loop environment steps per second, {c['observation']} "
         f"observation (the localizer runs on every frame), {c['policy']} policy, anatomy {c['anatomy']}, "
-        f"{c['steps']} timed steps per worker, each worker a `bronchosim.pool.WorkerPool` process (one worker: "
-        f"the caller's) with its own environment and one llvmpipe thread; {m['cpu_model']}, "
-        f"{m['logical_cpus']} CPUs. Steps/s: all workers' steps over the wall time from the first start to the "
-        "last end, and its ratio to one worker; per worker: the mean of each worker's own rate, on the wall "
+        f"{c['steps']} timed steps per worker, each worker a `bronchosim.pool.WorkerPool` process (one local "
+        "worker: the caller's; backend `ray`: a Ray actor) with its own environment and one llvmpipe thread; "
+        f"{m['cpu_model']}, {m['logical_cpus']} CPUs. Steps/s: all workers' steps over the wall time from the first "
+        "start to the last end, and its ratio to one worker of the same backend (x one) and, for Ray, to the "
+        "local run of as many workers (x local); per worker: the mean of each worker's own rate, on the wall "
         "clock and per CPU second of its process; CPU share min: the lowest worker CPU time over its wall "
         f"time (1 on a free core).{target}{shared}",
         "",
     ]
-    lines += table(["workers", "steps/s", "x one", "per worker", "per worker, CPU", "CPU share min"], rates)
+    lines += table(
+        ["workers", "backend", "steps/s", "x one", "x local", "per worker", "per worker, CPU", "CPU share min"], rates
+    )
     lines += [
         "",
         "Where a step goes (policy `act()` plus `env.step`, mean over the workers): ms per step and % of it.",
         "",
     ]
-    lines += table(["workers", "ms per step", "physics", "render", "localizer", "policy", "rest"], split)
+    lines += table(["workers", "backend", "ms per step", "physics", "render", "localizer", "policy", "rest"], split)
     return lines + sources(res, ["throughput.json"])
 
 

@@ -2,7 +2,7 @@
 and for 1, 2 and N workers of :class:`bronchosim.pool.WorkerPool`, and where a step's time goes.
 
 ``python -m benchmarks.throughput [--json PATH] [--steps N] [--workers 1,2,N] [--observation MODE]
-[--anatomy SEED]``
+[--anatomy SEED] [--ray-address ADDR]``
 
 Each worker holds its own environment (the default topological observation: every frame goes through the
 localizer) and drives the same episodes: seeds 0, 1, 2, ... toward the 14 non-root targets in turn, each
@@ -17,9 +17,13 @@ drives them instead.
 The environment is built and warmed up (:data:`WARMUP_STEPS` untimed steps) in each worker before the
 timed part; in a run of several workers a barrier starts their timed parts together, so each worker takes
 one item and they overlap. The run's rate is all the workers' steps over the time from the first start to
-the last end; the ratio divides it by the one-worker rate. Every process, the caller's included (which is
-the one worker of ``workers=1``), renders with one llvmpipe thread (``LP_NUM_THREADS=1``, set before MuJoCo
-is imported) and runs OpenCV and torch on one thread, so that one worker is one core's worth of work.
+the last end; the ratio divides it by the one-worker rate of the same backend. With ``--ray-address``,
+every worker count runs twice, on local processes and then on Ray actors (one CPU each, the same worker
+code; a Ray actor holding a ``threading.Barrier`` starts them together), and each Ray run's rate is
+divided by the local run's of as many workers (``ratio_to_local``): Ray's own cost once the actors are up.
+Every process, the caller's included (which is the one worker of ``workers=1``), renders with one llvmpipe
+thread (``LP_NUM_THREADS=1``, set before MuJoCo is imported) and runs OpenCV and torch on one thread, so
+that one worker is one core's worth of work.
 
 A step's time is split by timing the environment's parts in place (wrapping the bound methods on the
 instance; the code that runs is the environment's own): *physics* is ``Breathing.step`` (the
@@ -51,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 from benchmarks.cli import benchmark_parser
 from benchmarks.simulation import SHARED_CORE_WARNING, core_busy, machine_info
 from bronchosim.cli import InputError, entry
+from bronchosim.pool import add_ray_argument
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -111,6 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--anatomy", type=int, default=0, metavar="SEED", help="anatomy seed (0 = nominal airway), default 0"
     )
+    add_ray_argument(p, "also run every worker count")
     return p
 
 
@@ -137,10 +143,42 @@ class Config:
 
 @dataclass(frozen=True)
 class Item:
-    """One worker's timed part; ``barrier`` (a manager's proxy) starts the workers of a run together."""
+    """One worker's timed part; ``barrier`` (anything with ``wait(timeout)``: a manager's proxy for local
+    processes, a :class:`RayBarrier` for Ray actors) starts the workers of a run together."""
 
     worker: int
     barrier: Any = None
+
+
+class _BarrierActor:
+    """A ``threading.Barrier`` inside a Ray actor, whose ``wait`` calls run concurrently (``max_concurrency``)."""
+
+    def __init__(self, parties: int) -> None:
+        import threading
+
+        self._barrier = threading.Barrier(parties)
+
+    def wait(self, timeout: float) -> None:
+        self._barrier.wait(timeout)
+
+
+@dataclass(frozen=True)
+class RayBarrier:
+    """The Ray actors' barrier: a handle to a :class:`_BarrierActor` (picklable, as actor handles are)."""
+
+    actor: Any
+
+    @classmethod
+    def start(cls, parties: int) -> RayBarrier:
+        import ray
+
+        remote = ray.remote(num_cpus=0, max_concurrency=parties)(_BarrierActor)
+        return cls(remote.remote(parties))
+
+    def wait(self, timeout: float) -> None:
+        import ray
+
+        ray.get(self.actor.wait.remote(timeout))
 
 
 class PartTimer:
@@ -261,17 +299,22 @@ class ThroughputWorker:
 
 
 # ---------------------------------------------------------------- runs
-def run_workers(config: Config, workers: int) -> dict[str, Any]:
-    """One run of ``workers`` workers, each timing ``config.steps`` steps at the same time as the others."""
+def run_workers(config: Config, workers: int, ray_address: str | None = None) -> dict[str, Any]:
+    """One run of ``workers`` workers, each timing ``config.steps`` steps at the same time as the others: local
+    (the caller for one worker, processes for more) or, with ``ray_address``, Ray actors."""
     import multiprocessing
 
     from bronchosim.pool import WorkerPool
 
     started = time.perf_counter()
     make = functools.partial(ThroughputWorker, config)
-    with WorkerPool(make, workers, setup=one_thread_per_process) as pool:
+    with WorkerPool(make, workers, ray_address=ray_address, setup=one_thread_per_process) as pool:
+        backend = pool.backend
         if workers == 1:
             rows = pool.map([Item(0)])
+        elif ray_address is not None:
+            barrier = RayBarrier.start(workers)
+            rows = pool.map([Item(i, barrier) for i in range(workers)])
         else:
             with multiprocessing.get_context("spawn").Manager() as manager:
                 barrier = manager.Barrier(workers)
@@ -284,7 +327,7 @@ def run_workers(config: Config, workers: int) -> dict[str, Any]:
         del r["start"], r["end"], r["pid"]
     return {
         "workers": workers,
-        "backend": "inline" if workers == 1 else "processes",
+        "backend": backend,
         "steps": steps,
         "span_s": last - first,
         "steps_per_s": steps / (last - first),
@@ -306,12 +349,14 @@ def shares(row: dict[str, Any]) -> dict[str, float]:
 def table(results: dict[str, Any]) -> str:
     """The printed summary: rate per run and ratio to one worker, then the one-worker step's split."""
     runs = results["runs"]
-    head = ("workers", "steps/s", "x one", "per worker", "per worker, CPU", "CPU share min")
+    head = ("workers", "backend", "steps/s", "x one", "x local", "per worker", "per worker, CPU", "CPU share min")
     rows = [
         (
             str(r["workers"]),
+            r["backend"],
             f"{r['steps_per_s']:.1f}",
             f"{r['ratio_to_one']:.2f}" if r["ratio_to_one"] is not None else "-",
+            f"{r['ratio_to_local']:.2f}" if r.get("ratio_to_local") is not None else "-",
             f"{r['per_worker_steps_per_s']:.1f}",
             f"{r['per_worker_steps_per_cpu_s']:.1f}",
             f"{r['cpu_share_min']:.2f}",
@@ -358,13 +403,18 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     runs = []
     for workers in args.workers:
-        row = run_workers(config, workers)
-        row["shares"] = shares(row)
-        runs.append(row)
-        print(f"{workers} worker(s): {row['steps_per_s']:.1f} steps/s", flush=True)
-    one = next((r["steps_per_s"] for r in runs if r["workers"] == 1), None)
+        for address in (None, args.ray_address) if args.ray_address is not None else (None,):
+            row = run_workers(config, workers, address)
+            row["shares"] = shares(row)
+            runs.append(row)
+            print(f"{workers} worker(s), {row['backend']}: {row['steps_per_s']:.1f} steps/s", flush=True)
+    local = {r["workers"]: r["steps_per_s"] for r in runs if r["backend"] != "ray"}
+    ray_one = next((r["steps_per_s"] for r in runs if r["workers"] == 1 and r["backend"] == "ray"), None)
     for r in runs:
+        one = ray_one if r["backend"] == "ray" else local.get(1)  # the same backend's one worker
         r["ratio_to_one"] = r["steps_per_s"] / one if one else None
+        r["ratio_to_local"] = r["steps_per_s"] / local[r["workers"]] if r["backend"] == "ray" else None
+    one = local.get(1)
     machine = machine_info(-1, busy)
     del machine["pinned_core"], machine["process_threads"]
     machine["loadavg"] = loadavg
@@ -380,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
             "anatomy": args.anatomy,
             "steps": args.steps,
             "workers": args.workers,
+            "ray_address": args.ray_address,
             "warmup_steps": WARMUP_STEPS,
             "episode_steps": EPISODE_STEPS,
         },

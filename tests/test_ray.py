@@ -103,3 +103,21 @@ def test_sweep_on_ray_matches_local_processes(tmp_path: Path) -> None:
         for name in ("labels.csv", "predictions.csv"):
             rel = Path("cells") / c["cell"] / c["sequence"] / name
             assert (local / rel).read_bytes() == (on_ray / rel).read_bytes(), rel
+
+
+def test_throughput_on_ray_actors_beside_local_processes(tmp_path: Path) -> None:
+    """``benchmarks.throughput --ray-address local``: each worker count runs locally and on Ray actors (two
+    actors in two processes, started together by the barrier actor), and each Ray row is compared with the
+    local row of as many workers."""
+    out = tmp_path / "throughput.json"
+    _command("benchmarks.throughput", "--steps", "3", "--workers", "1,2", "--ray-address", "local", "--json", str(out))
+    d = json.loads(out.read_text())
+    assert d["config"]["ray_address"] == "local"
+    runs = {(r["workers"], r["backend"]): r for r in d["runs"]}
+    assert list(runs) == [(1, "inline"), (1, "ray"), (2, "processes"), (2, "ray")]
+    for workers in (1, 2):
+        ray_row, local_row = runs[workers, "ray"], runs[workers, "inline" if workers == 1 else "processes"]
+        assert ray_row["steps"] == local_row["steps"] == 3 * workers
+        assert ray_row["ratio_to_local"] == ray_row["steps_per_s"] / local_row["steps_per_s"]
+        assert local_row["ratio_to_local"] is None
+    assert runs[2, "ray"]["ratio_to_one"] == runs[2, "ray"]["steps_per_s"] / runs[1, "ray"]["steps_per_s"]
