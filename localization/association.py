@@ -64,6 +64,14 @@ paper is vague, and why:
   of *active* tracks ("tracked lumens in the current frame", Fig. 4), and only active tracks get new
   labels. A lost track keeps a label that is still valid (it may come back), but it neither forces a
   larger layout nor takes a label.
+* **A side opening in view takes no label.** The side openings (RB6 at BI, LB6 at LLB6) are left out
+  of the layouts, but from BI, RB6's orifice does show in closed loop, far out below the centre of the
+  view (seen obliquely, a flat lumen, often cut by the bottom edge). Labelled, it made the lower lobe's
+  way on and the middle lobe's orifice, still one blob, take a wrong label, which followed the lower
+  lobe's piece when the blob split. A lumen whose centre lies where a side opening shows
+  (:func:`at_side_opening`: within SIDE_OPENING_MAX_ANGLE_DEG of its nominal direction and at least
+  SIDE_OPENING_MIN_OFFSET out) is therefore taken for it: it keeps no new label and takes no part in
+  labelling the others (the blob stays unlabelled until it splits into two lumens of its own).
 * **A lone lumen is not labelled.** With a single active lumen the scope is in a branch looking down
   it; that lumen is the current branch's far end, not yet any one child. New labels are given only
   while two or more lumens are active; a label given then is kept by the lumen that remains, and that
@@ -96,12 +104,22 @@ from functools import cache
 from itertools import combinations, permutations
 
 from localization.tree import AirwayTree
-from localization.types import Track
+from localization.types import Box, Track
+from localization.view_model import box_offset
 
 # Segmental branches leaving their parent more steeply than this open on the side wall and show as a
 # lumen only when the tip turns to them: RB6 and LB6 (70 deg) are not in view looking down BI and LMB,
-# where TriRUL (60 deg) is seen from RMB. They take no label.
+# where TriRUL (60 deg) is seen from RMB. They take no label; a lumen where one shows obliquely is left
+# unlabelled (see SIDE_OPENING_MAX_ANGLE_DEG).
 MAX_SEGMENTAL_ANGLE_DEG = 65.0
+
+# A side opening shows, if at all, as a lumen far out in its direction, often near the frame's edge (RB6
+# from BI: a flat lumen 0.55-0.85 of the half-frame out below the centre). A lumen whose centre lies
+# within this angle of a side opening's nominal image direction, and at least this far from the centre
+# of the view (fraction of the half-frame), is taken for that opening.
+SIDE_OPENING_MAX_ANGLE_DEG = 35.0
+SIDE_OPENING_MIN_OFFSET = 0.5
+SIDE_OPENING_MIN_COS = math.cos(math.radians(SIDE_OPENING_MAX_ANGLE_DEG))
 
 # A lone new lumen at least this much inside a lost labelled track's last box is that lumen's core
 # (0.8 rather than 0.9: at the main carina the level-set detector's RMB core lies 86 % inside its lost box).
@@ -187,13 +205,34 @@ def label_positions(tree: AirwayTree, node: str) -> dict[str, Point]:
     return _layouts_and_positions(tree, node)[1]
 
 
+@cache
+def side_openings(tree: AirwayTree, node: str) -> tuple[str, ...]:
+    """The segmental branches opening on the side wall at ``node``'s branching point (no label, see
+    MAX_SEGMENTAL_ANGLE_DEG): RB6 at BI, LB6 at LLB6."""
+    return tuple(c for c in tree.all_children(node) if c not in orifices(tree, node))
+
+
+def at_side_opening(box: Box, node: str, tree: AirwayTree, frame_size: tuple[int, int]) -> bool:
+    """Whether ``box`` (pixels of a ``frame_size`` = (width, height) frame) lies where one of ``node``'s
+    side openings shows (see SIDE_OPENING_MAX_ANGLE_DEG; nominal directions, the scope upright)."""
+    ox, oy = box_offset(box, frame_size)
+    r = math.hypot(ox, oy)
+    if r < SIDE_OPENING_MIN_OFFSET:
+        return False
+    return any(
+        (ox * dx + oy * dy) / r >= SIDE_OPENING_MIN_COS
+        for dx, dy in (tree.image_direction(c) for c in side_openings(tree, node))
+    )
+
+
 def associate(
     tracks: Sequence[Track], node: str, tree: AirwayTree, frame_size: tuple[int, int] | None = None
 ) -> dict[int, str | None]:
     """The label of every track (by id) when the scope was last at ``node``; None for unlabelled.
 
-    ``frame_size`` is unused: the rules of :data:`ASSOCIATIONS` share one signature, and this one works in
-    the tracks' own pixels.
+    With ``frame_size`` (width, height in pixels), an unlabelled lumen far out where a side opening of
+    ``node`` shows (:func:`at_side_opening`) is taken for that opening: it stays unlabelled and takes no
+    part in the labelling of the others.
     """
     if not tracks:
         return {}
@@ -203,6 +242,13 @@ def associate(
     way_on = lone_way_on(tracks, node, tree)
     if way_on is not None:
         return way_on
+    if frame_size is not None:
+        aside = {
+            t.id for t in tracks if t.label is None and t.active and at_side_opening(t.box, node, tree, frame_size)
+        }
+        if aside:
+            labels = associate([t for t in tracks if t.id not in aside], node, tree)
+            return {**labels, **dict.fromkeys(aside)}
     positions = label_positions(tree, node)
     candidates = []
     for layout, expanded in all_layouts(tree, node):

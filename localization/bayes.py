@@ -34,14 +34,17 @@ other node (:meth:`TopologicalFilter.target`):
   within the last ``rise_window`` frames: the scope has retracted into the parent's branching point.
   Target = parent of S_{t-1}, ``miss_backward``. A rise moves the location once: a committed location
   change ends the run, so retracting from TriLUL into LMB's branching point does not carry on to TRA.
-  The bending of the tip at a branching point does not read as a retraction: not when every active lumen
-  carries a label module B gives at S_{t-1} (children, their orifices,
-  :func:`~localization.association.label_positions`) and they lie in two or more of its orifices. That is
+  Two conditions keep the bending of the tip at a branching point from reading as a retraction. Not when
+  every active lumen carries a label module B gives at S_{t-1} (children, their orifices,
+  :func:`~localization.association.label_positions`) and they lie in two or more of its orifices: that is
   S_{t-1}'s own branching point (bending towards a side-wall orifice pulls the tip back while a second
   orifice comes into view), whereas the parent's would bring in the sibling. Lumens all inside one child
   still read as the parent's branching point, since from LMB module B labels LMB's and RMB's lumens
-  coming back into view as two of TriLUL's orifices. The backward direction is the only retraction the
-  rise needs.
+  coming back into view as two of TriLUL's orifices. And only once the scope has pulled back at least
+  ``rise_retraction`` from the deepest point it reached since the location last changed
+  (:attr:`Observation.retraction`): against the carina single frames read backward while the count
+  flickers, and those sum to well under 0.1, whereas a real retraction passes 0.1 (the wall ahead 10 %
+  further) within a few frames.
 * **Backed out**, backward: the scope has pulled back ``retract_run`` from the deepest point it reached
   since the location last changed (:attr:`Observation.retraction`: minus the flow's expansion summed over
   the frames that show a lumen, floored at zero, i.e. the log of how much further the wall ahead is than
@@ -243,6 +246,7 @@ class TopologicalFilter:
         expansion_unit: float | None = 0.014,
         max_weight: float = 3.0,
         retract_run: float | None = 1.0,
+        rise_retraction: float = 0.1,
         entry_offset: float | None = 0.3,
         likelihood: str = "events",
     ) -> None:
@@ -262,6 +266,8 @@ class TopologicalFilter:
             raise ValueError(f"entry_offset must be in [0, 0.5] or None, got {entry_offset}")
         if retract_run is not None and not retract_run > 0.0:
             raise ValueError(f"retract_run must be positive or None, got {retract_run}")
+        if not rise_retraction >= 0.0:
+            raise ValueError(f"rise_retraction must be at least 0, got {rise_retraction}")
         if expansion_unit is not None and not expansion_unit > 0.0:
             raise ValueError(f"expansion_unit must be positive or None, got {expansion_unit}")
         if not max_weight > 0.0 or max_weight * max(p_forward * widest, p_backward) > 1.0:
@@ -278,6 +284,7 @@ class TopologicalFilter:
         self.expansion_unit = expansion_unit
         self.max_weight = max_weight
         self.retract_run = retract_run
+        self.rise_retraction = rise_retraction
         self.entry_offset = entry_offset
         self.likelihood_rule = likelihood
         self._transition = {
@@ -358,6 +365,7 @@ class TopologicalFilter:
             parent_in_view = (
                 obs.rise_age is not None
                 and obs.rise_age < self.rise_window
+                and obs.retraction >= self.rise_retraction
                 and not self._own_branching_point(here, obs.active_labels)
             )
             backed_out = self.retract_run is not None and obs.retraction >= self.retract_run

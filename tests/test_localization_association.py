@@ -236,6 +236,26 @@ def test_a_free_label_is_not_given_against_a_lost_lumens_place(tree):
     assert associate([lost, lb3, new], "TriLUL", tree) == {1: "LB1+2", 2: "LB3", 3: None}
 
 
+def test_a_lumen_far_out_where_a_side_opening_shows_takes_no_label(tree):
+    # From BI (anatomy 38 in closed loop): the far end, lower lobe and middle lobe still one blob, and
+    # RB6's orifice near the bottom edge. Labelled, the blob took RB5 and the edge lumen TriRLL, and
+    # the scope went into RLL7 on "RB5"; taken for RB6, neither is labelled (a lone lumen is not).
+    blob, edge = Track(id=1, box=Box(71, 64, 192, 189)), Track(id=2, box=Box(106, 223, 182, 249))
+    assert all(associate([blob, edge], "BI", tree).values())
+    assert associate([blob, edge], "BI", tree, (256, 256)) == {1: None, 2: None}
+    # The same boxes seen from a node without a side opening there are labelled as before.
+    assert all(associate([blob, edge], "RMB", tree, (256, 256)).values())
+    # Seen from further back (anatomy 43: the localizer names BI entered at the end of RMB), further in.
+    far_end, below_right = Track(id=1, box=Box(68, 61, 189, 183)), Track(id=2, box=Box(140, 171, 195, 214))
+    assert all(associate([far_end, below_right], "BI", tree).values())
+    assert associate([far_end, below_right], "BI", tree, (256, 256)) == {1: None, 2: None}
+    # Nearer the centre, or out on another side, the lumen is no side opening.
+    lifted = Track(id=2, box=Box(120, 150, 170, 180))
+    assert all(associate([blob, lifted], "BI", tree, (256, 256)).values())
+    right = Track(id=2, box=Box(200, 100, 256, 160))
+    assert all(associate([blob, right], "BI", tree, (256, 256)).values())
+
+
 def test_a_lone_lumen_shrinking_out_of_its_lost_track_takes_over_its_label(tree):
     # Anatomy 56 from the trachea: RMB's box grew to the dark region around it and fell back to its
     # core, too small for the tracker's IoU; the core, alone in view, is RMB's lumen still.

@@ -180,6 +180,18 @@ def test_backward_one_to_two_lumens_retracts_to_the_parent(tree):
     assert nodes[0] == "LMB" and nodes[-1] == "TRA"
 
 
+def test_a_rise_without_a_sustained_retraction_is_not_the_parent(tree):
+    # At a branching point the tip bends and bumps; single frames read backward while the lumen count
+    # flickers from one to several (closed loop at TriLUL's carina, estimate LMB): no retraction.
+    f = TopologicalFilter(tree)
+    f.reset("LMB")
+    for k in range(10):
+        assert step(f, obs(["LB3", "LB1+2", None], rise_age=k, retraction=0.05), BWD) == "LMB"
+    f = TopologicalFilter(tree, rise_retraction=0.0)
+    f.reset("LMB")
+    assert "TRA" in [step(f, obs(["LB3", "LB1+2", None], rise_age=k, retraction=0.05), BWD) for k in range(10)]
+
+
 @pytest.mark.parametrize(
     ("node", "labels"),
     [
@@ -268,6 +280,7 @@ def test_commit_rejects_invalid_beliefs(tree):
         {"max_weight": 0.0},
         {"max_weight": 100.0},
         {"retract_run": 0.0},
+        {"rise_retraction": -0.1},
         {"entry_offset": 0.6},
         {"entry_offset": -0.1},
     ],
