@@ -59,6 +59,16 @@ privileged: it reads simulator state, not the localizer) is the all-targets run 
 ``benchmarks/results/learning_state_ppo_all.json`` at 159,984 steps, its checkpoint of highest SPL on the
 validation anatomies 51-55; ``ppo_state.json`` beside it holds its training command.
 
+**Curriculum** (``--curriculum``): PPO's episodes draw their targets by depth in the airway tree (edges from
+TRA: LMB and RMB are depth 1, RB9+10 depth 5), starting with the shallowest of ``--targets``; when the success
+rate over the last ``--curriculum-window`` finished episodes of the stage reaches ``--curriculum-threshold``,
+the next depth's targets join the drawn ones (:mod:`agents.curriculum`, whose docstring says how the defaults
+are set). Every environment gets the new stage at once, in whichever processes or Ray actors hold it; the
+stage (0: the shallowest depth alone), the deepest unlocked depth and the rolling success rate go to
+TensorBoard (``curriculum/``), each
+checkpoint keeps the curriculum's state beside it (``ppo_<steps>_steps.curriculum.json``) for ``--resume``,
+and the run's ``.json`` holds the final state. The demonstrations of ``--demos`` cover every target.
+
 **Demonstrations** (``--demos N``, job ``i`` on anatomy ``i mod A`` of the A training anatomies, target
 ``i div A mod 14``, with seeds from ``--seed``) are collected by ``--workers`` processes or Ray actors, each keeping its
 environment while its jobs stay on one anatomy (building one and its first reset cost about 3 s, as much
@@ -92,6 +102,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents.curriculum import DEFAULT_THRESHOLD, DEFAULT_WINDOW, DepthCurriculum, curriculum_file
 from bronchosim.cli import EXIT_CODES_HELP, ArgumentParser, InputError, entry
 from bronchosim.outputs import atomic_write, check_output_file, check_output_folder
 from bronchosim.pool import add_ray_argument
@@ -105,18 +116,36 @@ TRAIN_EPISODE_STEPS = 1200
 
 
 class RandomTarget(gym.Wrapper):
-    """Draws the target of every episode from ``targets`` with the episode's own RNG (unless ``options`` names one)."""
+    """Draws the target of every episode from ``targets`` with the episode's own RNG (unless ``options`` names one).
 
-    def __init__(self, env: gym.Env, targets: list[str]) -> None:
+    Under a curriculum (``stage`` not None, :mod:`agents.curriculum`) :meth:`set_curriculum` changes the
+    targets drawn from the next episode on, and every step's info carries ``curriculum_stage``: the stage
+    the episode's target was drawn in, so that only the current stage's episodes are counted for it."""
+
+    def __init__(self, env: gym.Env, targets: list[str], stage: int | None = None) -> None:
         super().__init__(env)
         self.targets = targets
+        self.stage = stage
+        self._episode_stage = stage
         self._rng = np.random.default_rng(0)
+
+    def set_curriculum(self, targets: list[str], stage: int) -> None:
+        """Draw from ``targets`` (the unlocked ones of curriculum stage ``stage``) from the next episode on."""
+        self.targets = list(targets)
+        self.stage = stage
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         target = self.targets[int(self._rng.integers(len(self.targets)))]
+        self._episode_stage = self.stage
         return self.env.reset(seed=seed, options={"target": target, **(options or {})})
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self._episode_stage is not None:
+            info["curriculum_stage"] = self._episode_stage
+        return obs, reward, terminated, truncated, info
 
 
 class WithPolicyMemory(gym.Wrapper):
@@ -172,17 +201,25 @@ class AnatomyRotation(gym.Wrapper):
 
 
 def make_env(
-    anatomy: int | str | list[int | str], targets: list[str], observation: str, image_size: int
+    anatomy: int | str | list[int | str],
+    targets: list[str],
+    observation: str,
+    image_size: int,
+    stage: int | None = None,
 ) -> Callable[[], gym.Env]:
     """A factory for one training environment (what vectorized environments want); given a list of
-    anatomies, the environment visits them in turn, one episode each (:class:`AnatomyRotation`)."""
+    anatomies, the environment visits them in turn, one episode each (:class:`AnatomyRotation`). ``stage``:
+    the curriculum stage that ``targets`` are the unlocked targets of (:class:`RandomTarget`), if any. The
+    episode step limit is :data:`TRAIN_EPISODE_STEPS` as it is when the factory is made (it travels with the
+    factory to worker processes)."""
+    episode_steps = TRAIN_EPISODE_STEPS
 
     def build(one: int | str) -> gym.Env:
         import envs  # noqa: F401  (registers the env and selects the GL backend in the worker)
         from envs.bronchoscopy_env import BronchoscopyEnv
 
         env = BronchoscopyEnv(targets[0], anatomy=one, observation=observation, image_size=image_size)
-        env = gym.wrappers.TimeLimit(env, TRAIN_EPISODE_STEPS)
+        env = gym.wrappers.TimeLimit(env, episode_steps)
         if observation == "topological":  # the state observation is a Dict too, and needs no memory
             env = WithPolicyMemory(env)
         return gym.wrappers.RecordEpisodeStatistics(env)
@@ -191,7 +228,7 @@ def make_env(
 
     def thunk() -> gym.Env:
         env = AnatomyRotation(build, anatomies) if len(anatomies) > 1 else build(anatomies[0])
-        return RandomTarget(env, targets)
+        return RandomTarget(env, targets, stage)
 
     return thunk
 
@@ -502,6 +539,9 @@ def train(
     workers: int | None = None,
     ray_address: str | None = None,
     config: dict[str, Any] | None = None,
+    curriculum: bool = False,
+    curriculum_window: int = DEFAULT_WINDOW,
+    curriculum_threshold: float = DEFAULT_THRESHOLD,
 ) -> Path:
     """Train (or resume) PPO, warm-started from ``demos`` scripted episodes at each noise level of
     ``demo_noise`` (the same jobs at every level) or from the policy file ``init``, and save the policy to
@@ -520,7 +560,12 @@ def train(
     for the run, as :class:`bronchosim.pool.WorkerPool` does), collect the demonstrations and hold the
     ``n_envs`` environments of PPO's rollouts (:class:`agents.vec_env.WorkerVecEnv`); the results do not
     depend on which. A policy file (``init``, or the checkpoint ``resume`` continues from) that is not a PPO
-    policy for this observation raises :class:`agents.policies.PolicyFileError` before any training."""
+    policy for this observation raises :class:`agents.policies.PolicyFileError` before any training.
+
+    ``curriculum``: PPO's episodes draw their targets by depth (:class:`agents.curriculum.DepthCurriculum`
+    with ``curriculum_window`` and ``curriculum_threshold``; the demonstrations still cover every target);
+    each checkpoint keeps the curriculum's state beside it (:func:`agents.curriculum.curriculum_file`), a
+    resumed run goes on from that state, and ``out``'s ``.json`` holds the final one."""
     from bronchosim.pool import WorkerPool
 
     workers = n_envs if workers is None else workers
@@ -558,6 +603,9 @@ def train(
             workers=workers,
             ray_address=ray_address,
             config=config,
+            curriculum=curriculum,
+            curriculum_window=curriculum_window,
+            curriculum_threshold=curriculum_threshold,
         )
     finally:
         if session is not None:
@@ -583,6 +631,40 @@ def resume_point(where: bool | Path, ckpt_dir: Path, dagger: int) -> Path | None
     if found is not None and found.stem.startswith("ppo_bc_") and found.stem != f"ppo_bc_{dagger}_steps":
         return None
     return found
+
+
+def _stage_line(schedule: DepthCurriculum) -> str:
+    """The curriculum's stage in words, for the run's messages."""
+    rate = schedule.success_rate
+    recent = f"success {rate:.2f} over {len(schedule.recent)} episodes" if rate is not None else "no episode yet"
+    return (
+        f"stage {schedule.stage} (0-{len(schedule.groups) - 1}), depths {schedule.depths[0]}-{schedule.depth} "
+        f"({', '.join(schedule.unlocked)}), {recent}"
+    )
+
+
+def _curriculum(targets: list[str], window: int, threshold: float, previous: Path | None) -> DepthCurriculum:
+    """The run's curriculum: a fresh one over ``targets``, or, resuming from the PPO checkpoint ``previous``,
+    the state saved beside it (:class:`InputError` when it is missing or does not fit)."""
+    import json
+
+    from localization.tree import AirwayTree
+
+    fresh = DepthCurriculum.for_targets(targets, AirwayTree.load(), window, threshold)
+    if previous is None or previous.stem.startswith("ppo_bc_"):  # PPO has not started yet
+        return fresh
+    file = curriculum_file(previous)
+    try:
+        saved = DepthCurriculum.from_state(json.loads(file.read_text(encoding="utf-8")))
+        saved.check_fits(fresh)
+    except FileNotFoundError:
+        raise InputError(
+            f"--resume {previous}: no curriculum state beside it ({file.name}): the run trained without "
+            "--curriculum; resume it without, or train a new run with another --out"
+        ) from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--resume {previous}: {file.name}: {exc}") from None
+    return saved
 
 
 def _config_doc(config: dict[str, Any], **more: Any) -> dict[str, Any]:
@@ -623,6 +705,9 @@ def _train(
     workers: int,
     ray_address: str | None,
     config: dict[str, Any] | None,
+    curriculum: bool,
+    curriculum_window: int,
+    curriculum_threshold: float,
 ) -> Path:
     """:func:`train`, inside the run's Ray session (if any)."""
     import torch
@@ -640,6 +725,9 @@ def _train(
         write_json(ckpt_dir / "config.json", _config_doc(config))
     if previous is not None:
         report(f"resuming from {previous} ({load_ppo(previous).num_timesteps} steps done)")
+    schedule = _curriculum(targets, curriculum_window, curriculum_threshold, previous) if curriculum else None
+    if schedule is not None:
+        report(f"curriculum: {_stage_line(schedule)}")
     from tqdm import tqdm
 
     def collect(what: str, round_seed: int, driver: Path | None = None, noise: float = 0.0) -> list:
@@ -668,8 +756,10 @@ def _train(
             noisy = f" (noise {level:g})" if level > 0 else ""
             demonstrations += collect(f"scripted demonstrations{noisy}", seed, noise=level)
     # process i takes every n_envs-th training anatomy from the i-th (with fewer anatomies than processes, they share)
+    drawn, stage = (targets, None) if schedule is None else (schedule.unlocked, schedule.stage)
     factories = [
-        make_env(list(anatomies[i % len(anatomies) :: n_envs]), targets, observation, image_size) for i in range(n_envs)
+        make_env(list(anatomies[i % len(anatomies) :: n_envs]), drawn, observation, image_size, stage)
+        for i in range(n_envs)
     ]
     if ray_address is not None or 1 < workers < n_envs:
         from agents.vec_env import WorkerVecEnv
@@ -790,7 +880,10 @@ def _train(
             def _save(self) -> None:
                 self._last = self.model.num_timesteps
                 ckpt_dir.mkdir(parents=True, exist_ok=True)
-                atomic_write(ckpt_dir / f"ppo_{self._last}_steps.zip", self.model.save, suffix=".zip")
+                file = ckpt_dir / f"ppo_{self._last}_steps.zip"
+                if schedule is not None:  # first: a checkpoint that is there has its curriculum state
+                    write_json(curriculum_file(file), schedule.state_dict())
+                atomic_write(file, self.model.save, suffix=".zip")
 
             def _on_training_start(self) -> None:
                 self._last = self.model.num_timesteps
@@ -806,13 +899,42 @@ def _train(
             def _on_step(self) -> bool:
                 return True
 
-        callbacks = CallbackList([Checkpoints(), Progress(), CriticWarmup()])
+        class Curriculum(BaseCallback):
+            """Counts each finished episode of the current stage for the curriculum and, when it advances,
+            gives every environment the new stage's targets (``env_method``, whichever vectorized
+            environment holds them); logs the stage and the rolling success rate to TensorBoard."""
+
+            def _on_step(self) -> bool:
+                assert schedule is not None
+                for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                    if not done or info.get("curriculum_stage") != schedule.stage:
+                        continue
+                    if schedule.record(bool(info.get("success", False)), self.model.num_timesteps):
+                        self.training_env.env_method("set_curriculum", schedule.unlocked, schedule.stage)
+                        report(f"curriculum at {self.model.num_timesteps} steps: {_stage_line(schedule)}")
+                return True
+
+            def _on_rollout_end(self) -> None:
+                assert schedule is not None
+                self.logger.record("curriculum/stage", schedule.stage)
+                self.logger.record("curriculum/depth", schedule.depth)
+                self.logger.record("curriculum/targets", len(schedule.unlocked))
+                self.logger.record("curriculum/window_episodes", len(schedule.recent))
+                if schedule.success_rate is not None:
+                    self.logger.record("curriculum/success_rate", schedule.success_rate)
+
+        callbacks = CallbackList(
+            [Checkpoints(), Progress(), CriticWarmup(), *([Curriculum()] if schedule is not None else [])]
+        )
         remaining = max(timesteps - model.num_timesteps, 0) if previous is not None else timesteps
         if remaining > 0:
             model.learn(remaining, callback=callbacks, reset_num_timesteps=previous is None, tb_log_name="ppo")
         atomic_write(out, model.save, suffix=".zip")
         if config is not None:
-            write_json(out.with_suffix(".json"), _config_doc(config, steps_done=int(model.num_timesteps)))
+            more: dict[str, Any] = {"steps_done": int(model.num_timesteps)}
+            if schedule is not None:
+                more["curriculum"] = schedule.state_dict()
+            write_json(out.with_suffix(".json"), _config_doc(config, **more))
     finally:
         vec.close()
     return out
@@ -971,6 +1093,27 @@ def _parser() -> ArgumentParser:
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the demonstrations, the networks and the environments, default 0"
     )
+    p.add_argument(
+        "--curriculum",
+        action="store_true",
+        help="draw PPO's targets by depth in the airway tree: the shallowest first, the next depth added when "
+        "the success rate over the last --curriculum-window episodes of the stage reaches "
+        "--curriculum-threshold (agents/curriculum.py); off by default (every target from the start)",
+    )
+    p.add_argument(
+        "--curriculum-window",
+        type=int,
+        default=DEFAULT_WINDOW,
+        metavar="EPISODES",
+        help=f"finished training episodes the curriculum's success rate is taken over, default {DEFAULT_WINDOW}",
+    )
+    p.add_argument(
+        "--curriculum-threshold",
+        type=float,
+        default=DEFAULT_THRESHOLD,
+        metavar="RATE",
+        help=f"success rate in [0, 1] that unlocks the next depth, default {DEFAULT_THRESHOLD}",
+    )
     return p
 
 
@@ -995,6 +1138,9 @@ TRAINING_SETTINGS = (
     "n_epochs",
     "clip_range",
     "batch_size",
+    "curriculum",
+    "curriculum_window",
+    "curriculum_threshold",
 )
 PATH_SETTINGS = ("out", "logdir", "demo_cache", "init")
 
@@ -1102,10 +1248,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     config.update(anatomy_list=anatomy_list, target_list=list(targets), demo_noise_levels=list(demo_noise))
     if saved is not None:
         resolved = {"anatomies": "anatomy_list", "targets": "target_list", "demo_noise": "demo_noise_levels"}
+        unused = () if config["curriculum"] else ("curriculum_window", "curriculum_threshold")
         differ = [
             k
             for k in TRAINING_SETTINGS
-            if saved.get(resolved.get(k, k), config[resolved.get(k, k)]) != config[resolved.get(k, k)]
+            if k not in unused
+            and saved.get(resolved.get(k, k), config[resolved.get(k, k)]) != config[resolved.get(k, k)]
         ]
         if differ:
             where = "beside --out" if resume is True else str(resume)
@@ -1136,6 +1284,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise InputError(
             f"--bc-penalty must be >= 0, --n-epochs >= 1, --clip-range in (0, 1) and --batch-size >= 2; got "
             f"{args.bc_penalty}, {args.n_epochs}, {args.clip_range} and {args.batch_size}"
+        )
+    if args.curriculum_window < 1 or not 0.0 <= args.curriculum_threshold <= 1.0:
+        raise InputError(
+            f"--curriculum-window must be >= 1 and --curriculum-threshold in [0, 1]; got {args.curriculum_window} "
+            f"and {args.curriculum_threshold}"
         )
     if args.demo_cache is not None and args.demo_cache.exists() and not args.demo_cache.is_dir():
         raise InputError(f"--demo-cache must be a folder (it is created if missing), and {args.demo_cache} is a file")
@@ -1188,6 +1341,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         workers=args.workers,
         ray_address=args.ray_address,
         config=config,
+        curriculum=args.curriculum,
+        curriculum_window=args.curriculum_window,
+        curriculum_threshold=args.curriculum_threshold,
     )
     bar.close()
     print(f"policy saved to {out}")

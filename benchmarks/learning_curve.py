@@ -8,6 +8,11 @@ episodes as the baseline, under its own key (``random``, ``bc``); writes success
 steps as JSON (with its ``provenance``) and as a PNG (matplotlib). Each evaluation is kept in
 ``--evaluations`` (``agents.evaluate --resume`` continues it), so a rerun after an interruption or with a
 new checkpoint evaluates only what is missing.
+
+A run trained with ``agents.train --curriculum`` keeps its curriculum's state beside each checkpoint
+(:func:`agents.curriculum.curriculum_file`); each point then also holds the stage reached by then (the
+deepest unlocked depth, its targets and the rolling training success rate), the JSON the environment steps
+at which each depth was unlocked, and the figure marks them.
 """
 
 from __future__ import annotations
@@ -31,6 +36,28 @@ def checkpoints(run: Path) -> list[tuple[int, Path]]:
     if run.is_file():
         found.setdefault(int(load_ppo(run).num_timesteps), run)
     return sorted(found.items())
+
+
+def curriculum_at(file: Path) -> dict[str, Any] | None:
+    """The curriculum stage a checkpoint (or the run's policy file, from its ``.json``) was saved at: stage,
+    deepest unlocked depth, unlocked targets, rolling training success rate and the episodes it is over;
+    None for a run without a curriculum."""
+    from agents.curriculum import curriculum_file
+
+    state = None
+    if curriculum_file(file).is_file():
+        state = json.loads(curriculum_file(file).read_text(encoding="utf-8"))
+    elif file.with_suffix(".json").is_file():
+        state = json.loads(file.with_suffix(".json").read_text(encoding="utf-8")).get("curriculum")
+    if not isinstance(state, dict):
+        return None
+    keys = ("stage", "depth", "unlocked", "success_rate", "episodes", "advances")
+    return {
+        **{k: state[k] for k in keys},
+        "window_episodes": len(state["recent"]),
+        "stages": len(state["groups"]),
+        "shallowest": state["depths"][0],
+    }
 
 
 def evaluate(policy: str, ppo: Path | None, anatomies: str, targets: str, workers: int, json_path: Path) -> dict:
@@ -75,7 +102,24 @@ def plot(doc: dict[str, Any], path: Path) -> None:
         ax.set_ylabel(label)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower right")
+    stages = [c["curriculum"] for c in doc["checkpoints"] if c.get("curriculum")]
+    if stages:  # the steps at which each depth was unlocked, and the deepest unlocked depth at each point
+        for k, advance in enumerate(stages[-1]["advances"]):
+            for ax in axes:
+                ax.axvline(
+                    advance["steps"], color="tab:orange", ls=":", lw=1, label=None if k else "next depth unlocked"
+                )
+        for c in doc["checkpoints"]:
+            if c.get("curriculum"):
+                axes[0].annotate(
+                    f"d≤{c['curriculum']['depth']}",
+                    (c["steps"], c["success_rate"]),
+                    textcoords="offset points",
+                    xytext=(0, 6),
+                    ha="center",
+                    fontsize=7,
+                )
+    axes[0].legend(loc="upper left" if stages else "lower right")  # clear of the depth labels
     fig.suptitle(
         f"{doc['title']}: anatomies {doc['anatomies']}, targets {doc['targets']}",
         fontsize=10,
@@ -130,9 +174,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     points = []
     for steps, file in found:
         doc = evaluate("ppo", file, *where, args.evaluations / f"ppo_{steps}_steps.json")
-        points.append({"steps": steps, "policy_file": str(file), **summary(doc)})
+        stage = curriculum_at(file)
+        points.append(
+            {"steps": steps, "policy_file": str(file), **summary(doc), **({"curriculum": stage} if stage else {})}
+        )
+        where_in = f", curriculum depth <= {stage['depth']}" if stage else ""
         print(
-            f"{steps:>8} steps: success {100 * doc['overall']['success_rate']:5.1f} %, SPL {doc['overall']['spl']:.3f}"
+            f"{steps:>8} steps: success {100 * doc['overall']['success_rate']:5.1f} %, "
+            f"SPL {doc['overall']['spl']:.3f}{where_in}"
         )
     out = {
         "provenance": provenance(),
@@ -145,6 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.baseline: summary(baseline),
         "checkpoints": points,
     }
+    last = next((c["curriculum"] for c in reversed(points) if "curriculum" in c), None)
+    if last is not None:  # the depths unlocked during training, by the last evaluated point
+        out["curriculum_advances"] = last["advances"]
     write_json(args.json, out)
     plot(out, args.png)
     print(f"learning curve written to {args.json} and {args.png}")

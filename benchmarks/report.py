@@ -626,6 +626,71 @@ def bc_finetuning(res: Results) -> list[str]:
     return lines + sources(res, list(FINETUNING))
 
 
+# PPO from scratch on the localizer's observation with a depth curriculum (agents.train --curriculum), figure
+# docs/<same name>.png.
+CURRICULUM_LEARNING = "learning_topological_curriculum.json"
+
+
+def _reached_on(point: dict, targets: Sequence[str]) -> float | None:
+    """The success rate of a learning-curve point over the episodes of ``targets`` alone."""
+    rows = [point["per_target"][t] for t in targets if t in point["per_target"]]
+    episodes = sum(r["episodes"] for r in rows)
+    return sum(r["success_rate"] * r["episodes"] for r in rows) / episodes if episodes else None
+
+
+def curriculum_learning(res: Results) -> list[str]:
+    """The curriculum run's learning curve: per checkpoint, the depths unlocked by then, the rolling training
+    success rate the curriculum judges on, and success and SPL on the validation anatomies, over every target
+    and over the unlocked ones."""
+    d = res(CURRICULUM_LEARNING)
+    base = d[d.get("baseline", "random")]
+    targets = "all 14" if d["targets"] == "all" else d["targets"]
+    rows = [[BASELINE_ROW[d.get("baseline", "random")], "–", "–", pct(base["success_rate"]), "–", ms(base["spl"])]]
+    for c in d["checkpoints"]:
+        cur = c["curriculum"]
+        rolling = f"{pct(cur['success_rate'])} ({cur['window_episodes']})" if cur["success_rate"] is not None else "–"
+        depths = f"{cur['shallowest']}-{cur['depth']}" if cur["depth"] > cur["shallowest"] else str(cur["depth"])
+        rows.append(
+            [
+                f"{c['steps']:,}",
+                f"{depths} ({len(cur['unlocked'])} targets)",
+                rolling,
+                pct(c["success_rate"]),
+                pct(_reached_on(c, cur["unlocked"])),
+                ms(c["spl"]),
+            ]
+        )
+    advances = d.get("curriculum_advances", [])
+    unlocked = (
+        "; ".join(f"stage {a['stage']} at {a['steps']:,} steps (episode {a['episodes']})" for a in advances)
+        if advances
+        else "none: the run stayed at the first stage"
+    )
+    return [
+        "## Reinforcement learning with a depth curriculum",
+        "",
+        "PPO from scratch on the localizer's `topological` observation (with the policy memory), no "
+        "demonstrations, with `agents.train --curriculum` (`agents/curriculum.py`): the targets grouped by depth "
+        "in the airway tree (edges from TRA), the shallowest first, the next depth added when the success rate "
+        "over the last `--curriculum-window` finished training episodes of the stage reaches "
+        "`--curriculum-threshold`. `python -m benchmarks.learning_curve` runs `agents.evaluate --policy ppo` on "
+        "its checkpoints on validation anatomies, every target, at most 1800 steps an episode, and the random "
+        "policy on the same episodes.",
+        "",
+        f"{d['title']}: targets {targets}, anatomies {d['anatomies']} ({base['episodes']} episodes a point), "
+        f"trained with `{d['training']}`; figure `docs/{CURRICULUM_LEARNING.removesuffix('.json')}.png`. Depths "
+        f"unlocked: {unlocked}. Training success: the curriculum's rolling rate at the checkpoint, over the "
+        "last episodes of the stage (how many in brackets, at most the window); reached % unlocked: on the "
+        "validation episodes of the targets unlocked by then.",
+        "",
+        *table(
+            ["environment steps", "depths unlocked", "training success %", "reached %", "reached % unlocked", "SPL"],
+            rows,
+        ),
+        *sources(res, [CURRICULUM_LEARNING]),
+    ]
+
+
 def import_airway(res: Results) -> list[str]:
     d = res("import_airway.json")
     rows = []
@@ -1001,6 +1066,7 @@ SECTIONS: list[Callable[[Results], list[str]]] = [
     throughput,
     learning,
     bc_finetuning,
+    curriculum_learning,
     import_airway,
     appearance,
     realism,
