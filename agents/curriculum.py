@@ -19,7 +19,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from localization.tree import AirwayTree
 
 DEFAULT_WINDOW = 50
 DEFAULT_THRESHOLD = 0.7
@@ -30,12 +33,12 @@ class CurriculumStateError(ValueError):
     """A saved curriculum state that does not fit the run (other targets, other settings, unreadable)."""
 
 
-def target_depth(target: str, tree: Any) -> int:
-    """Edges from the root of ``tree`` (an :class:`localization.tree.AirwayTree`) to ``target``: 1 for LMB."""
-    return len(tree.path_from_root(target)) - 1
+def target_depth(target: str, tree: AirwayTree) -> int:
+    """Edges from the root of ``tree`` to ``target``: 1 for LMB (the tree's level, which counts the root as 1)."""
+    return tree.level(target) - 1
 
 
-def depth_groups(targets: Sequence[str], tree: Any) -> list[tuple[int, tuple[str, ...]]]:
+def depth_groups(targets: Sequence[str], tree: AirwayTree) -> list[tuple[int, tuple[str, ...]]]:
     """``targets`` grouped by depth, shallowest first, each group in the order ``targets`` gives."""
     by_depth: dict[int, list[str]] = {}
     for t in targets:
@@ -75,7 +78,11 @@ class DepthCurriculum:
 
     @classmethod
     def for_targets(
-        cls, targets: Sequence[str], tree: Any, window: int = DEFAULT_WINDOW, threshold: float = DEFAULT_THRESHOLD
+        cls,
+        targets: Sequence[str],
+        tree: AirwayTree,
+        window: int = DEFAULT_WINDOW,
+        threshold: float = DEFAULT_THRESHOLD,
     ) -> DepthCurriculum:
         """The curriculum over ``targets`` at stage 0, grouped by their depth in ``tree``."""
         groups = depth_groups(targets, tree)

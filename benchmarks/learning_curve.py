@@ -42,7 +42,7 @@ def curriculum_at(file: Path) -> dict[str, Any] | None:
     """The curriculum stage a checkpoint (or the run's policy file, from its ``.json``) was saved at: stage,
     deepest unlocked depth, unlocked targets, rolling training success rate and the episodes it is over;
     None for a run without a curriculum."""
-    from agents.curriculum import curriculum_file
+    from agents.curriculum import DepthCurriculum, curriculum_file
 
     state = None
     if curriculum_file(file).is_file():
@@ -51,12 +51,17 @@ def curriculum_at(file: Path) -> dict[str, Any] | None:
         state = json.loads(file.with_suffix(".json").read_text(encoding="utf-8")).get("curriculum")
     if not isinstance(state, dict):
         return None
-    keys = ("stage", "depth", "unlocked", "success_rate", "episodes", "advances")
+    c = DepthCurriculum.from_state(state)
     return {
-        **{k: state[k] for k in keys},
-        "window_episodes": len(state["recent"]),
-        "stages": len(state["groups"]),
-        "shallowest": state["depths"][0],
+        "stage": c.stage,
+        "depth": c.depth,
+        "unlocked": c.unlocked,
+        "success_rate": c.success_rate,
+        "episodes": c.episodes,
+        "advances": c.advances,
+        "window_episodes": len(c.recent),
+        "stages": len(c.groups),
+        "shallowest": c.depths[0],
     }
 
 
