@@ -402,8 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     config = Config(args.observation, args.anatomy, args.steps)
     started = time.perf_counter()
     runs = []
+    addresses = (None,) if args.ray_address is None else (None, args.ray_address)  # local, then Ray
     for workers in args.workers:
-        for address in (None, args.ray_address) if args.ray_address is not None else (None,):
+        for address in addresses:
             row = run_workers(config, workers, address)
             row["shares"] = shares(row)
             runs.append(row)
@@ -414,7 +415,6 @@ def main(argv: list[str] | None = None) -> int:
         one = ray_one if r["backend"] == "ray" else local.get(1)  # the same backend's one worker
         r["ratio_to_one"] = r["steps_per_s"] / one if one else None
         r["ratio_to_local"] = r["steps_per_s"] / local[r["workers"]] if r["backend"] == "ray" else None
-    one = local.get(1)
     machine = machine_info(-1, busy)
     del machine["pinned_core"], machine["process_threads"]
     machine["loadavg"] = loadavg
@@ -435,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
             "episode_steps": EPISODE_STEPS,
         },
         "machine": machine,
-        "one_worker_steps_per_s": one,
+        "one_worker_steps_per_s": local.get(1),
         "shared_cores": any(r["cpu_share_min"] < SHARED_CORE_WARNING for r in runs),
         "runs": runs,
         "wall_time_s": time.perf_counter() - started,
