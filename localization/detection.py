@@ -275,7 +275,10 @@ class LumenDetector:
       diagonal streak much less) and is at most ``max_aspect`` times longer than wide (in units of the
       frame's width and height). A lumen cut by the image border, or seen obliquely while the tip
       turns into a branch, is elongated too, hence the loose 4: at 3 the left main bronchus is lost in
-      closed loop each time the scope turns into it.
+      closed loop each time the scope turns into it. The components that fail only the fill test are
+      given apart, as weak boxes (:meth:`detect_tiered`): a lumen's outline can be for a while no blob
+      (two far orifices seen as one dumbbell-shaped far end), and the tracker continues a lumen it
+      tracked in the last frame with one (:mod:`localization.tracking`, "Weak boxes").
     * **Boxes too large**: the darkest cluster of the whole frame holds the deep hole and the shaded
       wall around it. The box of a component is the box of its *core*, the darker class of a 2-means
       (Otsu, :func:`otsu_level`) split of the component's own pixels: the deep part, which is what a
@@ -372,6 +375,14 @@ class LumenDetector:
     def detect_gray(self, gray: np.ndarray) -> list[Box]:
         """Lumen boxes of a uint8 grey image, :meth:`image` of the frame (for ``luminance="luma"`` the
         grayscale image the pipeline computes once for all modules)."""
+        return self.detect_tiered(gray)[0]
+
+    def detect_tiered(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
+        """The boxes of :meth:`detect_gray` and the *weak* boxes: the core boxes of the components as large
+        as a lumen that fail only the fill test (not compact: a crescent, or two far orifices seen as one
+        dumbbell-shaped blob). The tracker may continue a lumen it tracked in the last frame with one,
+        never start one (:mod:`localization.tracking`). A component too elongated is no weak box: a lumen
+        leaving the view through the frame's border is elongated, and its loss is real."""
         h, w = gray.shape
         scale = min(1.0, self.work_size / max(h, w))
         small = (
@@ -381,7 +392,7 @@ class LumenDetector:
         )
         lumen, fov, levels = self._masks(small, self.fov_tracker(small))
         if levels is None:
-            return []
+            return [], []
         contours, _ = cv2.findContours(lumen, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         fov_area = float(np.count_nonzero(fov)) if fov is not None else float(small.size)
         min_area = self.min_area_fraction * fov_area
@@ -402,14 +413,18 @@ class LumenDetector:
         # anisotropically resampled frame keeps the shape it had.
         fh, fw = small.shape
         kept: list[tuple[float, tuple[int, int, int, int], int, np.ndarray]] = []  # area, box, group, contour
+        weak: list[tuple[int, int, int, int]] = []
         for i, c in enumerate(contours):
             # Pixels of the filled component by Pick's theorem: polygon area + boundary pixels / 2 + 1.
             area = cv2.contourArea(c) + len(c) / 2.0 + 1.0
             x, y, bw, bh = cv2.boundingRect(c)
             rw, rh = bw / fw, bh / fh
-            if area < min_area or area < self.min_fill * bw * bh or max(rw, rh) > self.max_aspect * min(rw, rh):
+            if area < min_area or max(rw, rh) > self.max_aspect * min(rw, rh):
                 continue
             box = self._core_box(small, c, x, y, bw, bh) if self.core_boxes else (x, y, x + bw, y + bh)
+            if area < self.min_fill * bw * bh:
+                weak.append(box)
+                continue
             key = int(groups[c[0, 0, 1], c[0, 0, 0]]) if groups is not None else -1 - i
             kept.append((area, box, key, c))
         parent = {k[2]: k[2] for k in kept}
@@ -427,7 +442,10 @@ class LumenDetector:
                 merged[key] = [area, *box]
         sx, sy = w / small.shape[1], h / small.shape[0]
         found = sorted(merged.values(), key=lambda m: -m[0])
-        return [Box(m[1] * sx, m[2] * sy, m[3] * sx, m[4] * sy) for m in found]
+        return (
+            [Box(m[1] * sx, m[2] * sy, m[3] * sx, m[4] * sy) for m in found],
+            [Box(b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy) for b in weak],
+        )
 
     @staticmethod
     def _core_box(gray: np.ndarray, contour: np.ndarray, x: int, y: int, bw: int, bh: int) -> tuple[int, int, int, int]:

@@ -21,9 +21,11 @@ simulator's training sequences with :mod:`localization.tuning`, or in closed loo
 tracker runs with :data:`~localization.tracking.BRONCHOTOP`: ``min_hits=3``, new lumens are tracks only
 after three consecutive detections, and ``split_merges=True``, a box that joins two labelled lumens
 tracked side by side continues neither track, so neither label moves onto the other lumen (the second
-chosen from closed-loop failures, not on the training sequences). Module D's forward reference frame is
-the last one showing the branching point, i.e. two or more active lumens not all inside one child of the
-current location (:mod:`localization.switch`).
+chosen from closed-loop failures, not on the training sequences). With ``weak_boxes`` (the default; not
+in the paper preset) the K-means detector's components that fail only its fill test may continue a lumen
+tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other detectors give none.
+Module D's forward reference frame is the last one showing the branching point, i.e. two or more active
+lumens not all inside one child of the current location (:mod:`localization.switch`).
 """
 
 from __future__ import annotations
@@ -36,12 +38,12 @@ import numpy as np
 
 from localization.association import ASSOCIATIONS, associate, associate_paper, entered_child
 from localization.bayes import TopologicalFilter
-from localization.detection import detector_image, to_gray
+from localization.detection import LumenDetector, detector_image, to_gray
 from localization.flow import FlowEstimator, MotionSensor
 from localization.presets import PRESETS, LocalizerConfig, preset
 from localization.tracking import IoUTracker
 from localization.tree import AirwayTree
-from localization.types import Detector, Estimate
+from localization.types import Box, Detector, Estimate
 
 if TYPE_CHECKING:
     from localization.switch import SwitchVerifier
@@ -81,6 +83,7 @@ class BronchoTop:
         association: str = _SHIPPED.association,
         branching_reference: bool = _SHIPPED.branching_reference,
         verifier_params: Mapping[str, Any] | None = None,
+        weak_boxes: bool = _SHIPPED.weak_boxes,
     ) -> None:
         if verifier is not None and not use_switch_verification:
             raise ValueError("a verifier was passed with use_switch_verification=False")
@@ -102,6 +105,7 @@ class BronchoTop:
         self.tracker = IoUTracker(
             iou_threshold=iou_threshold, max_lost=max_lost, min_hits=min_hits, split_merges=split_merges
         )
+        self.weak_boxes = weak_boxes
         self.motion = MotionSensor(flow, small_size, dead_band)
         self.filter = TopologicalFilter(self.tree, **dict(filter_params or {}))
         if use_switch_verification and verifier is None:
@@ -129,6 +133,7 @@ class BronchoTop:
             "association": config.association,
             "branching_reference": config.branching_reference,
             "verifier_params": dict(config.verifier_params),
+            "weak_boxes": config.weak_boxes,
         }
         overrides = {k: v for k, v in overrides.items() if not (k == "detector" and v is None)}
         if overrides.get("verifier") is not None or not overrides.get("use_switch_verification", True):
@@ -182,9 +187,15 @@ class BronchoTop:
             )
         small = self.motion.shrink(gray)
         t1 = perf_counter()
-        boxes, anchors = self.detector.detect_anchored(detector_image(self.detector, frame, gray))
+        image = detector_image(self.detector, frame, gray)
+        weak: list[Box] = []
+        if self.weak_boxes and isinstance(self.detector, LumenDetector):
+            boxes, weak = self.detector.detect_tiered(image)
+            anchors = boxes
+        else:
+            boxes, anchors = self.detector.detect_anchored(image)
         t2 = perf_counter()
-        tracks = self.tracker.update(boxes, anchors)
+        tracks = self.tracker.update(boxes, anchors, weak)
         t3 = perf_counter()
         direction, expansion = self.motion.direction(small)
         t4 = perf_counter()

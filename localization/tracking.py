@@ -46,6 +46,17 @@ region (nested boxes) is no merge, and neither is a labelled lumen joined by an 
 would end a right track and its label). The rule was written from closed-loop failures on the evaluation
 anatomies (see ``docs/design-notes.md``).
 
+**Weak boxes** (``weak``; not in the paper). Module A drops the dark components that are not compact
+(under ``min_fill`` of their box): grooves and crescents, but also a lumen whose outline is for a while
+not a blob, such as two far orifices seen as one dumbbell-shaped far end. Near the threshold such a lumen
+is detected in one frame and dropped in the next, and to module C each drop is a lumen lost. As in
+ByteTrack (Zhang et al., ECCV 2022), where low-score detections are matched to the existing tracks in a
+second pass, these components (:meth:`~localization.detection.LumenDetector.detect_tiered`) are matched
+one to one, above the same IoU threshold, to the confirmed tracks that were active in the last frame and
+that no detection continued. A weak box never starts or confirms a track, never brings a lost one back,
+and is left out where it overlaps a detection that no track took: there the dark region has split into a
+new lumen and its surroundings, and the detection is the lumen.
+
 **Defaults.** The class defaults (``min_hits=1``, ``split_merges=False``) are the paper's tracker, which
 the tracking baselines (:mod:`localization.baselines`) use; BronchoTop
 (:class:`~localization.pipeline.BronchoTop`) passes :data:`BRONCHOTOP` (``min_hits=3``,
@@ -118,14 +129,17 @@ class IoUTracker:
         """The current confirmed tracks, active and lost, in order of id."""
         return list(self._tracks)
 
-    def update(self, boxes: Sequence[Box], anchors: Sequence[Box] | None = None) -> list[Track]:
+    def update(
+        self, boxes: Sequence[Box], anchors: Sequence[Box] | None = None, weak: Sequence[Box] = ()
+    ) -> list[Track]:
         """Match this frame's detections to the tracks and return the updated tracks, in order of id.
 
         Confirmed and tentative tracks are matched together. Matched tracks take the new box and become
         active; unmatched tracks become inactive and are removed on their ``max_lost``-th consecutive
         miss; unmatched tentative tracks are dropped; unmatched detections start tentative tracks,
         which become new unlabelled tracks on their ``min_hits``-th consecutive hit. With ``split_merges``,
-        a detection that joins two labelled lumens (module docstring) continues neither track.
+        a detection that joins two labelled lumens (module docstring) continues neither track. ``weak``
+        boxes then continue tracks active in the last frame that no detection continued (module docstring).
 
         ``anchors``, one per box (default: the boxes), are what the overlaps are computed on, here and in
         the next frame (each track keeps its last one, :attr:`Track.anchor`). A detector whose box of a
@@ -148,11 +162,17 @@ class IoUTracker:
         if self.split_merges:
             for i in [i for i in matched if i < n_confirmed and self._swallows(i, anchors[matched[i]], matched)]:
                 del matched[i]
+        taken = set(matched.values())
+        untaken = [b for j, b in enumerate(boxes) if j not in taken]
+        continued = self._continue_weakly(matched, [Box(*b) for b in weak], untaken)
         updated: list[Track] = []
         for i, track in enumerate(self._tracks):
             if i in matched:
                 j = matched[i]
                 updated.append(dataclasses.replace(track, box=boxes[j], anchor=anchors[j], active=True, n_lost=0))
+            elif i in continued:
+                box = continued[i]
+                updated.append(dataclasses.replace(track, box=box, anchor=box, active=True, n_lost=0))
             elif track.n_lost + 1 < self.max_lost:
                 updated.append(dataclasses.replace(track, active=False, n_lost=track.n_lost + 1))
         tentative: list[tuple[Box, Box, int]] = []
@@ -160,7 +180,6 @@ class IoUTracker:
             if n_confirmed + k in matched:
                 j = matched[n_confirmed + k]
                 tentative.append((boxes[j], anchors[j], hits + 1))
-        taken = set(matched.values())
         tentative += [(boxes[j], anchors[j], 1) for j in range(len(boxes)) if j not in taken]
         self._tentative = []
         for box, anchor, hits in tentative:
@@ -171,6 +190,21 @@ class IoUTracker:
                 self._tentative.append((box, anchor, hits))
         self._tracks = updated
         return self.tracks
+
+    def _continue_weakly(
+        self, matched: Mapping[int, int], weak: Sequence[Box], untaken: Sequence[Box]
+    ) -> dict[int, Box]:
+        """The weak box that continues each confirmed track active in the last frame and not in ``matched``,
+        by track index: one-to-one above the IoU threshold, weak boxes overlapping an ``untaken`` detection
+        left out (module docstring)."""
+        free = [i for i, t in enumerate(self._tracks) if t.active and i not in matched]
+        weak = [w for w in weak if not any(w.overlap(b) > 0.0 for b in untaken)]
+        if not free or not weak:
+            return {}
+        overlap = iou_matrix([self._tracks[i].anchor for i in free], weak)
+        gain = np.where(overlap > self.iou_threshold, 1.0 + overlap, 0.0)
+        rows, cols = linear_sum_assignment(gain, maximize=True)
+        return {free[int(r)]: weak[int(c)] for r, c in zip(rows, cols) if gain[r, c] > 0.0}
 
     def _swallows(self, i: int, anchor: Box, matched: Mapping[int, int]) -> bool:
         """Whether ``anchor``, matched to labelled track ``i``, is two labelled lumens seen as one: it holds

@@ -148,3 +148,18 @@ def test_to_gray_matches_the_rgb_weights():
     frame = np.zeros((4, 4, 3), np.uint8)
     frame[..., 0] = 200  # red only
     assert int(to_gray(frame)[0, 0]) == round(0.299 * 200)
+
+
+def test_a_crescent_is_a_weak_box_and_a_streak_is_nothing():
+    """``detect_tiered``: a compact dark blob is a lumen; a dark crescent (not compact: under ``min_fill`` of
+    its box) is a weak box the tracker may continue a lumen with; a long thin streak is neither."""
+    frame, truth = synthetic_frame(lumens=((0.25, 0.3, 0.08, 0.08),), seed=2)
+    dark = tuple(int(v) for v in frame[round(0.3 * 256), round(0.25 * 256)])
+    cv2.ellipse(frame, (170, 170), (45, 45), 0, 180, 360, dark, 9)  # an upper half-ring
+    cv2.line(frame, (20, 235), (200, 235), dark, 5)
+    detector = LumenDetector()
+    gray = detector.image(frame)
+    boxes, weak = detector.detect_tiered(gray)
+    assert_matches(boxes, truth)
+    assert boxes == detector.detect_gray(gray)
+    assert len(weak) == 1 and weak[0].x0 < 130 < 210 < weak[0].x1 and weak[0].y1 < 200

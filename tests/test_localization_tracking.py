@@ -243,3 +243,41 @@ def test_bronchotop_runs_the_bronchotop_preset_and_the_baselines_the_papers_trac
     )
     paper = TrackedLocalizer(SanchezRule(tree)).tracker
     assert (paper.min_hits, paper.split_merges) == (IoUTracker().min_hits, IoUTracker().split_merges) == (1, False)
+
+
+def test_weak_boxes_continue_active_tracks_only():
+    """A weak box (a component failing module A's shape tests) keeps a lumen tracked in the last frame
+    active, but never starts a track nor brings back a lost one."""
+    tracker = IoUTracker(min_hits=1)
+    (track,) = tracker.update([LEFT])
+    (kept,) = tracker.update([], weak=[shifted(LEFT, 4)])
+    assert kept.id == track.id and kept.active and kept.box == shifted(LEFT, 4)
+    (lost,) = tracker.update([])
+    assert not lost.active
+    (still_lost,) = tracker.update([], weak=[shifted(LEFT, 4)])
+    assert not still_lost.active and still_lost.n_lost == 2
+    assert IoUTracker(min_hits=1).update([], weak=[LEFT]) == []
+    confirming = IoUTracker(min_hits=2)
+    assert confirming.update([LEFT]) == [] and confirming.update([], weak=[LEFT]) == []
+    assert confirming.update([LEFT]) == []  # the weak frame did not count: confirmation starts again
+
+
+def test_weak_box_goes_to_the_track_a_strong_box_left():
+    """The strong detections are matched first; a weak box only takes a track none of them continued."""
+    tracker = IoUTracker(min_hits=1)
+    tracks = tracker.update([LEFT, RIGHT])
+    by_box = {t.box: t.id for t in tracks}
+    tracks = tracker.update([shifted(LEFT, 2)], weak=[shifted(LEFT, 3), shifted(RIGHT, 2)])
+    assert {t.id: t.box for t in tracks} == {by_box[LEFT]: shifted(LEFT, 2), by_box[RIGHT]: shifted(RIGHT, 2)}
+    assert all(t.active for t in tracks)
+
+
+def test_weak_box_beside_a_new_detection_is_left_out():
+    """Where the dark region a track followed splits into a new lumen and its surroundings, the new lumen
+    (a detection no track took) wins: the weak box overlapping it continues nothing."""
+    tracker = IoUTracker(min_hits=1)
+    (track,) = tracker.update([Box(100, 50, 210, 170)])
+    core, rim = Box(100, 95, 160, 155), Box(130, 50, 210, 170)  # IoU with the old box 0.27 and 0.73
+    tracks = tracker.update([core], weak=[rim])
+    old = next(t for t in tracks if t.id == track.id)
+    assert not old.active and {t.box for t in tracks if t.active} == {core}
