@@ -277,7 +277,7 @@ class LumenDetector:
       turns into a branch, is elongated too, hence the loose 4: at 3 the left main bronchus is lost in
       closed loop each time the scope turns into it. The components that fail only the fill test are
       given apart, as weak boxes (:meth:`detect_tiered`): a lumen's outline can be for a while no blob
-      (two far orifices seen as one dumbbell-shaped far end), and the tracker continues a lumen it
+      (two far orifices seen as one dumbbell-shaped far end), and the tracker can continue a lumen it
       tracked in the last frame with one (:mod:`localization.tracking`, "Weak boxes").
     * **Boxes too large**: the darkest cluster of the whole frame holds the deep hole and the shaded
       wall around it. The box of a component is the box of its *core*, the darker class of a 2-means

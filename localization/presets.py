@@ -17,10 +17,10 @@ below), and only where that does not apply here the shipped localizer:
   component nor a morphological step; as in their code for simulated frames, a component is kept when
   it covers 1 % of the frame (of its field of view where it has a mask; ``min_area_fraction=0.01``; their
   real frames use 2 %) and the mask is not opened (``open_speckle=False``). IoU tracker, IoU > 0.3, a
-  track removed after ``M_track`` = 5 missed frames (L105), no merge rule and no weak boxes. L105 names no track
-  confirmation, but L252 says "the sporadic false positives are filtered out by our temporal tracking", which a
-  tracker that reports every detection at once does not do, and their code uses a track only once it has been
-  seen in 5 frames: ``min_hits`` = 5 (5 consecutive frames here; theirs counts the frames a live track was seen).
+  track removed after ``M_track`` = 5 missed frames (L105), no merge rule. L105 names no track confirmation,
+  but L252 says "the sporadic false positives are filtered out by our temporal tracking", which a tracker that
+  reports every detection at once does not do, and their code uses a track only once it has been seen in 5
+  frames: ``min_hits`` = 5 (5 consecutive frames here; theirs counts the frames a live track was seen).
 * **B.** The children and grandchildren of S_{t-1} are the labels (L111); the tracked boxes, ordered left
   to right by centre, take them in the tree model's order (L112), the children while the lumens in view
   are at most as many, children and grandchildren when more (L118, Fig. 4), and a label stays with its
@@ -79,7 +79,8 @@ class LocalizerConfig:
     (:data:`~localization.association.ASSOCIATIONS`). ``branching_reference``: module D's forward reference
     is the last frame showing the branching point (True, :mod:`localization.pipeline`) or the last with two
     or more active lumens. ``weak_boxes``: module A's components that fail only its fill test may continue a
-    lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes").
+    lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); off in both presets, an
+    option (``docs/design-notes.md`` gives what it gains in CT airways and costs in procedural ones).
     """
 
     name: str = "default"
@@ -93,7 +94,7 @@ class LocalizerConfig:
     filter_params: tuple[tuple[str, Any], ...] = ()
     verifier_params: tuple[tuple[str, Any], ...] = ()
     branching_reference: bool = True
-    weak_boxes: bool = True
+    weak_boxes: bool = False
 
     def __post_init__(self) -> None:
         if self.association not in ASSOCIATIONS:
@@ -135,7 +136,6 @@ PRESETS: dict[str, LocalizerConfig] = {
         filter_params=(("likelihood", "count"), ("expansion_unit", None)),
         verifier_params=(("n_f", 10), ("recount", "count"), ("fold", False)),
         branching_reference=False,
-        weak_boxes=False,
     ),
     "default": LocalizerConfig(),
     "view": LocalizerConfig(name="view", association="view"),

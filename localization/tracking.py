@@ -55,7 +55,8 @@ second pass, these components (:meth:`~localization.detection.LumenDetector.dete
 one to one, above the same IoU threshold, to the confirmed tracks that were active in the last frame and
 that no detection continued. A weak box never starts or confirms a track, never brings a lost one back,
 and is left out where it overlaps a detection that no track took: there the dark region has split into a
-new lumen and its surroundings, and the detection is the lumen.
+new lumen and its surroundings, and the detection is the lumen. :class:`~localization.pipeline.BronchoTop`
+passes weak boxes only with ``weak_boxes`` (an option, off in both presets: ``docs/design-notes.md``).
 
 **Defaults.** The class defaults (``min_hits=1``, ``split_merges=False``) are the paper's tracker, which
 the tracking baselines (:mod:`localization.baselines`) use; BronchoTop

@@ -3,6 +3,7 @@ tests/test_layers.py)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -209,3 +210,29 @@ def test_tuning_replay_gives_the_live_estimates(walk):
     (acc,) = replay_accuracies(lambda **kw: BronchoTop(use_switch_verification=False, **FAST, **kw), replay, [seq])
     assert acc == sum(a == b for a, b in zip(live_nodes, labels)) / len(labels)
     assert acc > 0.9
+
+
+def test_weak_boxes_keep_a_lumen_whose_outline_stops_being_a_blob():
+    """With ``weak_boxes`` a tracked lumen that turns for a few frames into a crescent (a dark component that
+    fails module A's fill test) stays active; without, as in both presets, it is lost on those frames."""
+    disc_scene = ((0.25, 0.3, 0.07, 0.07), (0.66, 0.55, 0.12, 0.12))
+
+    def frame(crescent: bool) -> np.ndarray:
+        img, _ = synthetic_frame(lumens=disc_scene[:1] if crescent else disc_scene, seed=2, noise_seed=0)
+        if crescent:
+            dark = tuple(int(v) for v in img[round(0.3 * 256), round(0.25 * 256)])
+            img = img.copy()
+            cv2.ellipse(img, (169, 156), (38, 38), 0, 180, 360, dark, 9)  # the second lumen as an upper half-ring
+        return img
+
+    frames = [frame(False)] * 4 + [frame(True)] * 3 + [frame(False)] * 2
+    states = {}
+    for weak in (False, True):
+        bt = BronchoTop(use_switch_verification=False, weak_boxes=weak)
+        counts = []
+        for f in frames:
+            counts.append(sum(t.active for t in bt.update(f).tracks))
+        states[weak] = counts
+    assert states[False][3] == states[True][3] == 2  # both lumens tracked before
+    assert states[True][4:7] == [2, 2, 2] and states[False][4:7] == [1, 1, 1]
+    assert not BronchoTop().weak_boxes and not BronchoTop.paper(use_switch_verification=False).weak_boxes

@@ -42,13 +42,13 @@ def test_the_paper_preset_uses_the_papers_modules(rendered, tree):
     assert bt.detector.k == 5 and not bt.detector.core_boxes and bt.detector.merge_fraction == 0.0
     assert (bt.tracker.iou_threshold, bt.tracker.max_lost, bt.tracker.min_hits) == (0.3, 5, 5)
     assert bt.detector.min_area_fraction == 0.01 and not bt.detector.open_speckle
-    assert not bt.tracker.split_merges and not bt.weak_boxes
+    assert not bt.tracker.split_merges
     assert bt.verifier is not None and bt.verifier.n_f == 10 and bt.verifier.recount == "count"
     assert not bt.verifier.fold and not bt.branching_reference
     assert bt.filter.likelihood_rule == "count" and bt.filter.expansion_unit is None
     assert bt.association == "paper"
     shipped = BronchoTop(tree)
-    assert shipped.filter.likelihood_rule == "events" and shipped.association == "orifices" and shipped.weak_boxes
+    assert shipped.filter.likelihood_rule == "events" and shipped.association == "orifices"
     paper, default = _run(bt, rendered), _run(BronchoTop.default(tree), rendered)
     assert any(p[2] != d[2] or not np.array_equal(p[1], d[1]) for p, d in zip(paper, default))
     assert not BronchoTop.paper(tree, use_switch_verification=False).verifier
