@@ -375,7 +375,7 @@ class LumenDetector:
     def detect_gray(self, gray: np.ndarray) -> list[Box]:
         """Lumen boxes of a uint8 grey image, :meth:`image` of the frame (for ``luminance="luma"`` the
         grayscale image the pipeline computes once for all modules)."""
-        return self.detect_tiered(gray)[0]
+        return self._detect(gray, weak_boxes=False)[0]
 
     def detect_tiered(self, gray: np.ndarray) -> tuple[list[Box], list[Box]]:
         """The boxes of :meth:`detect_gray` and the *weak* boxes: the core boxes of the components as large
@@ -383,6 +383,10 @@ class LumenDetector:
         dumbbell-shaped blob). The tracker may continue a lumen it tracked in the last frame with one,
         never start one (:mod:`localization.tracking`). A component too elongated is no weak box: a lumen
         leaving the view through the frame's border is elongated, and its loss is real."""
+        return self._detect(gray, weak_boxes=True)
+
+    def _detect(self, gray: np.ndarray, weak_boxes: bool) -> tuple[list[Box], list[Box]]:
+        """:meth:`detect_tiered`; the weak boxes (their core boxes cost an Otsu split each) only when asked."""
         h, w = gray.shape
         scale = min(1.0, self.work_size / max(h, w))
         small = (
@@ -419,10 +423,11 @@ class LumenDetector:
             area = cv2.contourArea(c) + len(c) / 2.0 + 1.0
             x, y, bw, bh = cv2.boundingRect(c)
             rw, rh = bw / fw, bh / fh
-            if area < min_area or max(rw, rh) > self.max_aspect * min(rw, rh):
+            compact = area >= self.min_fill * bw * bh
+            if area < min_area or max(rw, rh) > self.max_aspect * min(rw, rh) or not (compact or weak_boxes):
                 continue
             box = self._core_box(small, c, x, y, bw, bh) if self.core_boxes else (x, y, x + bw, y + bh)
-            if area < self.min_fill * bw * bh:
+            if not compact:
                 weak.append(box)
                 continue
             key = int(groups[c[0, 0, 1], c[0, 0, 0]]) if groups is not None else -1 - i

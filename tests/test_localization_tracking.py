@@ -246,7 +246,7 @@ def test_bronchotop_runs_the_bronchotop_preset_and_the_baselines_the_papers_trac
 
 
 def test_weak_boxes_continue_active_tracks_only():
-    """A weak box (a component failing module A's shape tests) keeps a lumen tracked in the last frame
+    """A weak box (a component failing only module A's fill test) keeps a lumen tracked in the last frame
     active, but never starts a track nor brings back a lost one."""
     tracker = IoUTracker(min_hits=1)
     (track,) = tracker.update([LEFT])
