@@ -3,8 +3,12 @@ node's view (:mod:`localization.view_model`), or to clutter, jointly with the vi
 
 At the current location ``S`` a *layout* is the node's orifices with any of its model children replaced by
 their own orifices seen through them (a child seen as one lumen hides its orifices; resolved, it is no
-longer one lumen). An assignment maps each active track to one orifice of a layout, each orifice to at
-most one track, or leaves a track as clutter. Its cost is minus the log of its probability:
+longer one lumen). A child counts as resolved only when two or more of its orifices take lumens: one lumen
+seen through a child is that child's, since module C reads a labelled lumen as the branch the scope enters
+next, and an orifice's label on it skips the child (from the trachea, RMB's far end lies where BI's orifice
+does, and a tip pointing towards it puts it nearer BI's nominal position than RMB's). An assignment maps
+each active track to one orifice of a layout, each orifice to at most one track, or leaves a track as
+clutter. Its cost is minus the log of its probability:
 
 * **Geometry.** The assigned lumens' offsets ``p`` (half-frames, :class:`~localization.view_model.Camera`)
   are the orifices' mean offsets ``q`` under a similarity ``p = a q + b`` (complex ``a``: scale and roll,
@@ -176,8 +180,8 @@ def best_assignment(
 ) -> tuple[float, dict[int, str | None]]:
     """The least-cost assignment of ``members`` (offsets ``points``) to the orifices of one of ``layouts``: its cost
     and the label of each member (None: clutter). Exhaustive over each member's ``options``; no orifice takes
-    two members, and a layout that resolves a child into its own orifices counts only when one of them takes a
-    member (otherwise the child is simply out of view, which the layout with it whole already prices)."""
+    two members, and a layout that resolves a child into its own orifices counts only when two of them take
+    members (module docstring: one lumen seen through a child is that child's)."""
     best: tuple[float, dict[int, str | None]] | None = None
     for layout in layouts:
         names = {o.name: o for o in layout}
@@ -187,7 +191,8 @@ def best_assignment(
             chosen = [c[0] for c in combo if c[0] is not None]
             if len(chosen) != len(set(chosen)):
                 continue
-            if expanded - {names[c].via for c in chosen}:  # a child resolved shows one of its orifices at least
+            vias = [names[c].via for c in chosen if names[c].kind == "deeper"]
+            if any(vias.count(v) < 2 for v in expanded):  # a resolved child shows two of its orifices at least
                 continue
             cost = sum(c[1] for c in combo) - inherited(members, combo)
             if best is not None and cost >= best[0]:

@@ -131,6 +131,17 @@ def test_labels_persist_and_a_lone_new_lumen_takes_none(model, tree):
     assert labels == {1: "LMB", 2: "RMB"}
 
 
+def test_one_lumen_seen_through_a_child_is_the_childs_and_two_resolve_it(model, tree):
+    assoc = ViewAssociation(model)
+    # from the trachea, the tip turned towards RMB: its far end lies nearer the centre, where BI's orifice is
+    assert assoc([_track(1, -0.44, 0.0), _track(2, 0.15, 0.0)], "TRA", tree, SIZE) == {1: "LMB", 2: "RMB"}
+    # from LMB, LLB6's lumen where its own orifice TriLLB lies: still LLB6 (entering it is entering LLB6)
+    assert assoc([_track(1, -0.32, -0.32), _track(2, -0.11, 0.18)], "LMB", tree, SIZE) == {1: "TriLUL", 2: "LLB6"}
+    # two lumens through RLL7 resolve it into its orifices
+    bi = [_track(1, -0.33, -0.07), _track(2, -0.06, 0.09), _track(3, 0.29, -0.29)]
+    assert assoc(bi, "BI", tree, SIZE) == {1: "RB7", 2: "TriRLL", 3: "RB4+5"}
+
+
 def test_the_view_localizer_runs_deterministically_on_rendered_frames(tree, rendered):
     frames = rendered
 
