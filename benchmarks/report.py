@@ -946,7 +946,7 @@ def heldout_benchmark(res: Results) -> list[str]:
 
 VIEW_VALIDATION = (("default", "evaluation_validation_default.json"), ("view", "evaluation_validation_view.json"))
 VIEW_ROLL = (("default", "sweep_roll_default.json"), ("view", "sweep_roll_view.json"))
-VIEW_NAVIGATION = (("default", "navigation_validation_default.json"), ("view", "navigation_validation_view.json"))
+VIEW_NAVIGATION = (("default", "navigation_scripted_anatomies_51-60.json"), ("view", "navigation_validation_view.json"))
 
 
 def view_model(res: Results) -> list[str]:
