@@ -279,6 +279,15 @@ class LumenDetector:
       given apart, as weak boxes (:meth:`detect_tiered`): a lumen's outline can be for a while no blob
       (two far orifices seen as one dumbbell-shaped far end), and the tracker can continue a lumen it
       tracked in the last frame with one (:mod:`localization.tracking`, "Weak boxes").
+    * **A lumen with a dark crease attached** (``bodies``, an option, off in both presets of
+      :mod:`localization.presets`): a thin dark line (a fold's shaded crease, the shadow along a
+      curving wall) that touches a lumen joins it in one component, which then fails the fill or the
+      elongation test and the lumen is lost for as long as the line touches it. With ``bodies`` such a
+      component is replaced by the pieces of its *body*: the component opened by a disc of half its
+      largest inscribed radius (:func:`lumen_bodies`), so that what is thinner than half the widest
+      part falls away; each piece then takes the tests as a component does. A crescent or a groove is
+      thin throughout, keeps its shape and is dropped as before. Half is set from what it stands for,
+      not tuned.
     * **Boxes too large**: the darkest cluster of the whole frame holds the deep hole and the shaded
       wall around it. The box of a component is the box of its *core*, the darker class of a 2-means
       (Otsu, :func:`otsu_level`) split of the component's own pixels: the deep part, which is what a
@@ -330,6 +339,7 @@ class LumenDetector:
     glint_level: int = 224
     open_speckle: bool = True
     luminance: str = "auto"
+    bodies: bool = False
     fov_tracker: FieldOfViewTracker = field(default_factory=FieldOfViewTracker, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -418,6 +428,9 @@ class LumenDetector:
         fh, fw = small.shape
         kept: list[tuple[float, tuple[int, int, int, int], int, np.ndarray]] = []  # area, box, group, contour
         weak: list[tuple[int, int, int, int]] = []
+        if self.bodies:
+            limits = (fw, fh), min_area, self.min_fill, self.max_aspect
+            contours = [p for c in contours for p in lumen_bodies(c, *limits)]
         for i, c in enumerate(contours):
             # Pixels of the filled component by Pick's theorem: polygon area + boundary pixels / 2 + 1.
             area = cv2.contourArea(c) + len(c) / 2.0 + 1.0
@@ -494,6 +507,28 @@ class LumenDetector:
         if self.open_speckle:
             lumen = cv2.morphologyEx(lumen, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         return lumen, fov, (float(upper[0]), float(upper[1]))
+
+
+def lumen_bodies(
+    contour: np.ndarray, frame_size: tuple[int, int], min_area: float, min_fill: float, max_aspect: float
+) -> list[np.ndarray]:
+    """A component's contour, or, where the component is as large as a lumen and fails the fill or the
+    elongation test (``min_fill``, ``max_aspect``; ``frame_size`` = (width, height) its units), the contours
+    of its body: the component opened by a disc of half its largest inscribed radius, so that thin dark
+    lines attached to a lumen fall away (:class:`LumenDetector`, ``bodies``). The contour itself where
+    the opening leaves nothing."""
+    area = cv2.contourArea(contour) + len(contour) / 2.0 + 1.0
+    x, y, bw, bh = cv2.boundingRect(contour)
+    rw, rh = bw / frame_size[0], bh / frame_size[1]
+    if area < min_area or (area >= min_fill * bw * bh and max(rw, rh) <= max_aspect * min(rw, rh)):
+        return [contour]
+    inside = np.zeros((bh + 2, bw + 2), np.uint8)
+    cv2.drawContours(inside, [contour], 0, 1, thickness=-1, offset=(1 - x, 1 - y))
+    radius = float(cv2.distanceTransform(inside, cv2.DIST_L2, 3).max())
+    size = 2 * max(1, round(radius / 2.0)) + 1
+    body = cv2.morphologyEx(inside, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    pieces, _ = cv2.findContours(body, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return [p + np.array([x - 1, y - 1], dtype=p.dtype) for p in pieces] or [contour]
 
 
 def _root(parent: dict[int, int], key: int) -> int:

@@ -24,6 +24,8 @@ tracked side by side continues neither track, so neither label moves onto the ot
 chosen from closed-loop failures, not on the training sequences). With ``weak_boxes`` (an option, off in
 both presets) the K-means detector's components that fail only its fill test may continue a lumen
 tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other detectors give none.
+With ``recent_first`` (an option, off in both presets) the tracker matches the tracks seen in the last
+frame before the lost ones (:mod:`localization.tracking`, "Recent tracks first").
 Module D's forward reference frame is the last one showing the branching point, i.e. two or more active
 lumens not all inside one child of the current location (:mod:`localization.switch`).
 """
@@ -84,6 +86,7 @@ class BronchoTop:
         branching_reference: bool = _SHIPPED.branching_reference,
         verifier_params: Mapping[str, Any] | None = None,
         weak_boxes: bool = _SHIPPED.weak_boxes,
+        recent_first: bool = _SHIPPED.recent_first,
     ) -> None:
         if verifier is not None and not use_switch_verification:
             raise ValueError("a verifier was passed with use_switch_verification=False")
@@ -103,7 +106,11 @@ class BronchoTop:
         else:
             self._associate = associate if association == "orifices" else associate_paper
         self.tracker = IoUTracker(
-            iou_threshold=iou_threshold, max_lost=max_lost, min_hits=min_hits, split_merges=split_merges
+            iou_threshold=iou_threshold,
+            max_lost=max_lost,
+            min_hits=min_hits,
+            split_merges=split_merges,
+            recent_first=recent_first,
         )
         self.weak_boxes = weak_boxes
         self.motion = MotionSensor(flow, small_size, dead_band)
@@ -134,6 +141,7 @@ class BronchoTop:
             "branching_reference": config.branching_reference,
             "verifier_params": dict(config.verifier_params),
             "weak_boxes": config.weak_boxes,
+            "recent_first": config.recent_first,
         }
         overrides = {k: v for k, v in overrides.items() if not (k == "detector" and v is None)}
         if overrides.get("verifier") is not None or not overrides.get("use_switch_verification", True):

@@ -81,6 +81,8 @@ class LocalizerConfig:
     or more active lumens. ``weak_boxes``: module A's components that fail only its fill test may continue a
     lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); off in both presets, an
     option (``docs/design-notes.md`` gives what it gains in CT airways and costs in procedural ones).
+    ``recent_first``: the tracker matches the tracks seen in the last frame before the lost ones
+    (:mod:`localization.tracking`, "Recent tracks first"); off in both presets, an option.
     """
 
     name: str = "default"
@@ -95,6 +97,7 @@ class LocalizerConfig:
     verifier_params: tuple[tuple[str, Any], ...] = ()
     branching_reference: bool = True
     weak_boxes: bool = False
+    recent_first: bool = False
 
     def __post_init__(self) -> None:
         if self.association not in ASSOCIATIONS:

@@ -58,6 +58,17 @@ and is left out where it overlaps a detection that no track took: there the dark
 new lumen and its surroundings, and the detection is the lumen. :class:`~localization.pipeline.BronchoTop`
 passes weak boxes only with ``weak_boxes`` (an option, off in both presets: ``docs/design-notes.md``).
 
+**Recent tracks first** (``recent_first``; not in the paper). In one assignment, a lost track can take a
+detection from the track that continued the same lumen in the last frame: approaching a branching point,
+a lumen's box grows for a frame to the dark region around it and falls back to its core, below the IoU
+threshold; the core starts a new track, module B hands the label over to it
+(:mod:`localization.association`), and when the detection next grows a little, it overlaps the lost,
+unlabelled track's large last box more than the new track's core and revives the lost one, unlabelled,
+while the labelled one is lost. As in DeepSORT's matching cascade (Wojke et al., ICIP 2017), which
+matches the tracks seen most recently first, the tracks seen in the last frame (active and tentative)
+are matched first, and the lost ones only to the detections left. An option, off in both presets
+(``docs/design-notes.md``).
+
 **Defaults.** The class defaults (``min_hits=1``, ``split_merges=False``) are the paper's tracker, which
 the tracking baselines (:mod:`localization.baselines`) use; BronchoTop
 (:class:`~localization.pipeline.BronchoTop`) passes :data:`BRONCHOTOP` (``min_hits=3``,
@@ -103,7 +114,12 @@ class IoUTracker:
     """
 
     def __init__(
-        self, iou_threshold: float = 0.3, max_lost: int = 5, min_hits: int = 1, split_merges: bool = False
+        self,
+        iou_threshold: float = 0.3,
+        max_lost: int = 5,
+        min_hits: int = 1,
+        split_merges: bool = False,
+        recent_first: bool = False,
     ) -> None:
         if not 0.0 <= iou_threshold < 1.0:
             raise ValueError(f"iou_threshold must be in [0, 1), got {iou_threshold}")
@@ -115,6 +131,7 @@ class IoUTracker:
         self.max_lost = max_lost
         self.min_hits = min_hits
         self.split_merges = split_merges
+        self.recent_first = recent_first
         self._tracks: list[Track] = []
         self._tentative: list[tuple[Box, Box, int]] = []  # (last box, its anchor, consecutive hits so far)
         self._next_id = 0
@@ -135,7 +152,8 @@ class IoUTracker:
     ) -> list[Track]:
         """Match this frame's detections to the tracks and return the updated tracks, in order of id.
 
-        Confirmed and tentative tracks are matched together. Matched tracks take the new box and become
+        Confirmed and tentative tracks are matched together (with ``recent_first``, those seen in the last
+        frame before the lost ones, module docstring). Matched tracks take the new box and become
         active; unmatched tracks become inactive and are removed on their ``max_lost``-th consecutive
         miss; unmatched tentative tracks are dropped; unmatched detections start tentative tracks,
         which become new unlabelled tracks on their ``min_hits``-th consecutive hit. With ``split_merges``,
@@ -158,8 +176,13 @@ class IoUTracker:
         gain = np.where(overlap > self.iou_threshold, 1.0 + overlap, 0.0)
         matched: dict[int, int] = {}
         if gain.size:
-            rows, cols = linear_sum_assignment(gain, maximize=True)
-            matched = {int(r): int(c) for r, c in zip(rows, cols) if gain[r, c] > 0.0}
+            seen = np.array([t.active for t in self._tracks] + [True] * len(self._tentative), dtype=bool)
+            for stage in (seen, ~seen) if self.recent_first else (np.ones_like(seen),):
+                g = gain.copy()
+                g[~stage, :] = 0.0
+                g[:, list(matched.values())] = 0.0
+                rows, cols = linear_sum_assignment(g, maximize=True)
+                matched.update({int(r): int(c) for r, c in zip(rows, cols) if g[r, c] > 0.0})
         if self.split_merges:
             for i in [i for i in matched if i < n_confirmed and self._swallows(i, anchors[matched[i]], matched)]:
                 del matched[i]

@@ -163,3 +163,19 @@ def test_a_crescent_is_a_weak_box_and_a_streak_is_nothing():
     assert_matches(boxes, truth)
     assert boxes == detector.detect_gray(gray)
     assert len(weak) == 1 and weak[0].x0 < 130 < 210 < weak[0].x1 and weak[0].y1 < 200
+
+
+def test_bodies_keep_a_lumen_a_dark_crease_runs_into():
+    """``bodies``: a thin dark line joined to a lumen makes one component that fails the shape tests (the
+    lumen lost, the whole a weak box); the component's body is the lumen. A crescent stays a weak box."""
+    frame, truth = synthetic_frame(lumens=((0.4, 0.45, 0.09, 0.09),), seed=3)
+    cx, cy = round(0.4 * 256), round(0.45 * 256)
+    dark = tuple(int(v) for v in frame[cy, cx])
+    cv2.line(frame, (cx + 15, cy - 15), (250, 10), dark, 3)  # a crease from the lumen's rim to a corner
+    cv2.ellipse(frame, (190, 200), (40, 40), 0, 180, 360, dark, 7)  # an upper half-ring
+    plain, with_bodies = LumenDetector(), LumenDetector(bodies=True)
+    boxes, weak = plain.detect_tiered(plain.image(frame))
+    assert boxes == [] and len(weak) == 2
+    boxes, weak = with_bodies.detect_tiered(with_bodies.image(frame))
+    assert_matches(boxes, truth)
+    assert len(weak) == 1 and weak[0].x0 > 140 and weak[0].y0 > 150

@@ -281,3 +281,19 @@ def test_weak_box_beside_a_new_detection_is_left_out():
     tracks = tracker.update([core], weak=[rim])
     old = next(t for t in tracks if t.id == track.id)
     assert not old.active and {t.box for t in tracks if t.active} == {core}
+
+
+@pytest.mark.parametrize("recent_first", [False, True])
+def test_recent_first_keeps_a_lumen_on_the_track_that_continued_it(recent_first):
+    # A lumen boxed by its whole dark region, then by its core (IoU 0.28: a new track), then a little
+    # larger: by IoU it is nearer the lost track's large box (0.56) than the new track's core (0.50).
+    tracker = IoUTracker(min_hits=1, recent_first=recent_first)
+    tracker.update([Box(79, 64, 185, 187)])
+    tracker.update([Box(84, 109, 144, 170)])
+    active = [t.id for t in tracker.update([Box(84, 90, 170, 175)]) if t.active]
+    assert active == ([1] if recent_first else [0])
+    # lost tracks still resume when nothing seen in the last frame claims the detection
+    tracker = IoUTracker(min_hits=1, recent_first=recent_first)
+    tracker.update([Box(10, 10, 60, 60)])
+    tracker.update([])
+    assert [(t.id, t.active) for t in tracker.update([Box(12, 12, 62, 62)])] == [(0, True)]

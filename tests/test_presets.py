@@ -37,6 +37,14 @@ def test_the_default_preset_is_what_ships(rendered, tree):
     assert any(s[2] for s in shipped)  # lumens were tracked, so the comparison means something
 
 
+def test_the_options_reach_the_modules_they_set(tree):
+    config = dataclasses.replace(PRESETS["default"], detector_params=(("bodies", True),), recent_first=True)
+    loc = BronchoTop.from_config(config, tree, use_switch_verification=False)
+    assert loc.detector.bodies and loc.tracker.recent_first
+    shipped = BronchoTop.default(tree, use_switch_verification=False)
+    assert not shipped.detector.bodies and not shipped.tracker.recent_first and not shipped.weak_boxes
+
+
 def test_the_paper_preset_uses_the_papers_modules(rendered, tree):
     bt = BronchoTop.paper(tree)
     assert bt.detector.k == 5 and not bt.detector.core_boxes and bt.detector.merge_fraction == 0.0
