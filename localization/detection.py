@@ -423,8 +423,6 @@ class LumenDetector:
                 glints = cv2.bitwise_and(closed, cv2.compare(small, self.glint_level, cv2.CMP_GE))
                 loose = cv2.bitwise_or(loose, glints)
             _, groups = cv2.connectedComponents(loose, connectivity=8, ltype=cv2.CV_32S)
-        # Elongation is measured in units of the frame's width and height, so that a lumen of an
-        # anisotropically resampled frame keeps the shape it had.
         fh, fw = small.shape
         kept: list[tuple[float, tuple[int, int, int, int], int, np.ndarray]] = []  # area, box, group, contour
         weak: list[tuple[int, int, int, int]] = []
@@ -432,12 +430,8 @@ class LumenDetector:
             limits = (fw, fh), min_area, self.min_fill, self.max_aspect
             contours = [p for c in contours for p in lumen_bodies(c, *limits)]
         for i, c in enumerate(contours):
-            # Pixels of the filled component by Pick's theorem: polygon area + boundary pixels / 2 + 1.
-            area = cv2.contourArea(c) + len(c) / 2.0 + 1.0
-            x, y, bw, bh = cv2.boundingRect(c)
-            rw, rh = bw / fw, bh / fh
-            compact = area >= self.min_fill * bw * bh
-            if area < min_area or max(rw, rh) > self.max_aspect * min(rw, rh) or not (compact or weak_boxes):
+            area, (x, y, bw, bh), compact, elongated = component_shape(c, (fw, fh), self.min_fill, self.max_aspect)
+            if area < min_area or elongated or not (compact or weak_boxes):
                 continue
             box = self._core_box(small, c, x, y, bw, bh) if self.core_boxes else (x, y, x + bw, y + bh)
             if not compact:
@@ -509,18 +503,29 @@ class LumenDetector:
         return lumen, fov, (float(upper[0]), float(upper[1]))
 
 
+def component_shape(
+    contour: np.ndarray, frame_size: tuple[int, int], min_fill: float, max_aspect: float
+) -> tuple[float, tuple[int, int, int, int], bool, bool]:
+    """A component's pixel count, bounding rectangle (x, y, width, height), whether it is compact (fills at
+    least ``min_fill`` of that rectangle) and whether it is elongated (more than ``max_aspect`` times longer
+    than wide, in units of ``frame_size`` = (width, height), so that a lumen of an anisotropically resampled
+    frame keeps the shape it had): module A's shape tests (:class:`LumenDetector`)."""
+    # Pixels of the filled component by Pick's theorem: polygon area + boundary pixels / 2 + 1.
+    area = cv2.contourArea(contour) + len(contour) / 2.0 + 1.0
+    x, y, bw, bh = cv2.boundingRect(contour)
+    rw, rh = bw / frame_size[0], bh / frame_size[1]
+    return area, (x, y, bw, bh), area >= min_fill * bw * bh, max(rw, rh) > max_aspect * min(rw, rh)
+
+
 def lumen_bodies(
     contour: np.ndarray, frame_size: tuple[int, int], min_area: float, min_fill: float, max_aspect: float
 ) -> list[np.ndarray]:
     """A component's contour, or, where the component is as large as a lumen and fails the fill or the
-    elongation test (``min_fill``, ``max_aspect``; ``frame_size`` = (width, height) its units), the contours
-    of its body: the component opened by a disc of half its largest inscribed radius, so that thin dark
-    lines attached to a lumen fall away (:class:`LumenDetector`, ``bodies``). The contour itself where
-    the opening leaves nothing."""
-    area = cv2.contourArea(contour) + len(contour) / 2.0 + 1.0
-    x, y, bw, bh = cv2.boundingRect(contour)
-    rw, rh = bw / frame_size[0], bh / frame_size[1]
-    if area < min_area or (area >= min_fill * bw * bh and max(rw, rh) <= max_aspect * min(rw, rh)):
+    elongation test (:func:`component_shape`), the contours of its body: the component opened by a disc of
+    half its largest inscribed radius, so that thin dark lines attached to a lumen fall away
+    (:class:`LumenDetector`, ``bodies``). The contour itself where the opening leaves nothing."""
+    area, (x, y, bw, bh), compact, elongated = component_shape(contour, frame_size, min_fill, max_aspect)
+    if area < min_area or (compact and not elongated):
         return [contour]
     inside = np.zeros((bh + 2, bw + 2), np.uint8)
     cv2.drawContours(inside, [contour], 0, 1, thickness=-1, offset=(1 - x, 1 - y))
