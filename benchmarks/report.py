@@ -144,7 +144,8 @@ def forward_split(data: dict[str, Any], method: str) -> tuple[float, float]:
 
 def anatomy_range(data: dict[str, Any]) -> str:
     a = data["anatomies"]
-    return f"{a[0]}-{a[-1]}" if a == list(range(a[0], a[-1] + 1)) else ",".join(map(str, a))
+    ints = all(isinstance(x, int) for x in a)
+    return f"{a[0]}-{a[-1]}" if ints and a == list(range(a[0], a[-1] + 1)) else ",".join(map(str, a))
 
 
 def reached(data: dict[str, Any] | None) -> str:
@@ -210,7 +211,8 @@ def presets(res: Results) -> list[str]:
         "`assets/datasets/bronchotop_sim.yaml` with each preset of `localization/presets.py` (`--localizer`): "
         "`default`, BronchoTop as it ships, `paper`, modules A-D as the paper writes them and its authors' "
         "code where the text is silent (its Table III setting), and `view`, `default` with module B as inference "
-        "under the view model (see [The view model](#the-view-model)), each with its own module A; BT+D on the "
+        "under the view model and module A's weak boxes (see [The view model](#the-view-model)), each with its own "
+        "module A; BT+D on the "
         "forward-only and forward-backward sequences, and "
         "module A's detection precision / recall at IoU > 0.3. The presets run on the same recordings, made "
         "at the commit below (the first table's files may come from earlier recordings).",
@@ -947,6 +949,10 @@ def heldout_benchmark(res: Results) -> list[str]:
 VIEW_VALIDATION = (("default", "evaluation_validation_default.json"), ("view", "evaluation_validation_view.json"))
 VIEW_ROLL = (("default", "sweep_roll_default.json"), ("view", "sweep_roll_view.json"))
 VIEW_NAVIGATION = (("default", "navigation_scripted_anatomies_51-60.json"), ("view", "navigation_validation_view.json"))
+VIEW_NAVIGATION_CT = (
+    ("default", "navigation_ct_variants_validation.json"),
+    ("view", "navigation_ct_variants_validation_view.json"),
+)
 
 
 def view_model(res: Results) -> list[str]:
@@ -1024,28 +1030,33 @@ def view_model(res: Results) -> list[str]:
         "",
     ]
     lines += table(["preset, method", *(f"roll {r}" for r in rolls)], rows)
-    navs = {name: res(file) for name, file in VIEW_NAVIGATION}
-    first = next(iter(navs.values()))
-    lines += [
-        "",
-        f"Closed loop (`python -m agents.evaluate --policy scripted --localizer PRESET`), validation anatomies "
-        f"{anatomy_range(first)}, every target:",
-        "",
-    ]
-    lines += table(
-        ["preset", "episodes", "reached", "SPL", "localization"],
-        [
+    for group, where in (
+        (VIEW_NAVIGATION, "validation anatomies {}"),
+        (VIEW_NAVIGATION_CT, "the CT variants {} (validation)"),
+    ):
+        navs = {name: res(file) for name, file in group}
+        first = next(iter(navs.values()))
+        lines += [
+            "",
+            f"Closed loop (`python -m agents.evaluate --policy scripted --localizer PRESET`), "
+            f"{where.format(anatomy_range(first))}, every target:",
+            "",
+        ]
+        lines += table(
+            ["preset", "episodes", "reached", "SPL", "localization"],
             [
-                f"`{name}`",
-                str(d["overall"]["episodes"]),
-                reached(d),
-                f"{d['overall']['spl']:.2f}",
-                pct(d["overall"]["localization_accuracy"]),
-            ]
-            for name, d in navs.items()
-        ],
-    )
-    files = ["view_model.json", *(f for group in (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION) for _, f in group)]
+                [
+                    f"`{name}`",
+                    str(d["overall"]["episodes"]),
+                    reached(d),
+                    f"{d['overall']['spl']:.2f}",
+                    pct(d["overall"]["localization_accuracy"]),
+                ]
+                for name, d in navs.items()
+            ],
+        )
+    groups = (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION, VIEW_NAVIGATION_CT)
+    files = ["view_model.json", *(f for group in groups for _, f in group)]
     return lines + sources(res, files)
 
 

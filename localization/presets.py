@@ -79,8 +79,9 @@ class LocalizerConfig:
     (:data:`~localization.association.ASSOCIATIONS`). ``branching_reference``: module D's forward reference
     is the last frame showing the branching point (True, :mod:`localization.pipeline`) or the last with two
     or more active lumens. ``weak_boxes``: module A's components that fail only its fill test may continue a
-    lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); off in both presets, an
-    option (``docs/design-notes.md`` gives what it gains in CT airways and costs in procedural ones).
+    lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); on in ``view``, off in
+    ``default`` and ``paper`` (``docs/design-notes.md`` gives what it gains in CT airways and costs in
+    procedural ones).
     ``recent_first``: the tracker matches the tracks seen in the last frame before the lost ones
     (:mod:`localization.tracking`, "Recent tracks first"); off in both presets, an option.
     """
@@ -141,15 +142,16 @@ PRESETS: dict[str, LocalizerConfig] = {
         branching_reference=False,
     ),
     "default": LocalizerConfig(),
-    "view": LocalizerConfig(name="view", association="view"),
+    "view": LocalizerConfig(name="view", association="view", weak_boxes=True),
 }
 """The presets by name (module docstring). ``view`` is ``default`` with module B as inference under the view
-model (:mod:`localization.view_association`), the localizer being built towards; ``default`` ships."""
+model (:mod:`localization.view_association`) and module A's weak boxes (``weak_boxes``), the localizer being
+built towards; ``default`` ships."""
 
 PRESET_NAMES = tuple(PRESETS)
 PRESET_HELP = (
     "localizer preset: default (BronchoTop as it ships), paper (modules A-D as the paper writes them) or view "
-    "(default with module B under the view model); localization/presets.py; default default"
+    "(default with module B under the view model and weak boxes); localization/presets.py; default default"
 )
 
 

@@ -56,7 +56,8 @@ one to one, above the same IoU threshold, to the confirmed tracks that were acti
 that no detection continued. A weak box never starts or confirms a track, never brings a lost one back,
 and is left out where it overlaps a detection that no track took: there the dark region has split into a
 new lumen and its surroundings, and the detection is the lumen. :class:`~localization.pipeline.BronchoTop`
-passes weak boxes only with ``weak_boxes`` (an option, off in both presets: ``docs/design-notes.md``).
+passes weak boxes only with ``weak_boxes`` (on in the ``view`` preset, off in ``default`` and ``paper``:
+``docs/design-notes.md``).
 
 **Recent tracks first** (``recent_first``; not in the paper). In one assignment, a lost track can take a
 detection from the track that continued the same lumen in the last frame: approaching a branching point,

@@ -45,6 +45,13 @@ def test_the_options_reach_the_modules_they_set(tree):
     assert not shipped.detector.bodies and not shipped.tracker.recent_first and not shipped.weak_boxes
 
 
+def test_the_view_preset_is_the_default_with_the_view_association_and_weak_boxes(tree):
+    view = BronchoTop.named("view", tree, use_switch_verification=False)
+    assert view.association == "view" and view.weak_boxes
+    as_default = dataclasses.replace(PRESETS["view"], name="default", association="orifices", weak_boxes=False)
+    assert as_default == PRESETS["default"]  # nothing else differs
+
+
 def test_the_paper_preset_uses_the_papers_modules(rendered, tree):
     bt = BronchoTop.paper(tree)
     assert bt.detector.k == 5 and not bt.detector.core_boxes and bt.detector.merge_fraction == 0.0
