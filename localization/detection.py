@@ -279,7 +279,7 @@ class LumenDetector:
       given apart, as weak boxes (:meth:`detect_tiered`): a lumen's outline can be for a while no blob
       (two far orifices seen as one dumbbell-shaped far end), and the tracker can continue a lumen it
       tracked in the last frame with one (:mod:`localization.tracking`, "Weak boxes").
-    * **A lumen with a dark crease attached** (``bodies``, an option, off in both presets of
+    * **A lumen with a dark crease attached** (``bodies``, an option, off in every preset of
       :mod:`localization.presets`): a thin dark line (a fold's shaded crease, the shadow along a
       curving wall) that touches a lumen joins it in one component, which then fails the fill or the
       elongation test and the lumen is lost for as long as the line touches it. With ``bodies`` such a

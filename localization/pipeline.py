@@ -21,10 +21,11 @@ simulator's training sequences with :mod:`localization.tuning`, or in closed loo
 tracker runs with :data:`~localization.tracking.BRONCHOTOP`: ``min_hits=3``, new lumens are tracks only
 after three consecutive detections, and ``split_merges=True``, a box that joins two labelled lumens
 tracked side by side continues neither track, so neither label moves onto the other lumen (the second
-chosen from closed-loop failures, not on the training sequences). With ``weak_boxes`` (an option, off in
-both presets) the K-means detector's components that fail only its fill test may continue a lumen
-tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other detectors give none.
-With ``recent_first`` (an option, off in both presets) the tracker matches the tracks seen in the last
+chosen from closed-loop failures, not on the training sequences). With ``weak_boxes`` (on in the ``view``
+preset, off in ``default`` and ``paper``) the K-means detector's components that fail only its fill test
+may continue a lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other
+detectors give none.
+With ``recent_first`` (an option, off in every preset) the tracker matches the tracks seen in the last
 frame before the lost ones (:mod:`localization.tracking`, "Recent tracks first").
 Module D's forward reference frame is the last one showing the branching point, i.e. two or more active
 lumens not all inside one child of the current location (:mod:`localization.switch`).

@@ -1,7 +1,7 @@
-"""The localizer's two presets: ``default`` (BronchoTop as it ships) and ``paper`` (the paper as written).
+"""The localizer's presets: ``default`` (BronchoTop as it ships), ``paper`` (the paper as written) and ``view``.
 
 A :class:`LocalizerConfig` is a frozen record of every choice :class:`~localization.pipeline.BronchoTop`
-makes that the two presets differ in; ``BronchoTop.from_config(PRESETS[name])``, ``BronchoTop.default()``
+makes that the presets differ in; ``BronchoTop.from_config(PRESETS[name])``, ``BronchoTop.default()``
 and ``BronchoTop.paper()`` build them, and ``--localizer paper|default|view`` chooses one on every command
 that runs the localizer. The field defaults are the shipped localizer, so ``LocalizerConfig()`` is the
 ``default`` preset and ``BronchoTop()`` is ``BronchoTop.default()``.
@@ -50,7 +50,7 @@ DIS flow instead of RAFT (L132; no weights for it here) and the siamese weights 
 ``localization/weights/siamese.pt``. Their code also runs its simulated sequences at every third frame;
 ``paper`` runs every frame it is given.
 
-``benchmarks.presets`` measures both presets on the simulated test sequences (``docs/results.md``,
+``benchmarks.presets`` measures the presets on the simulated test sequences (``docs/results.md``,
 "Localizer presets"). On the two training sequences BT with ``paper`` scores 80 %: the 1 % smallest
 component and the 5-frame confirmation keep the plain darkest cluster's one-frame dark pieces of the
 upper trachea from being tracked, labelled and, when one is lost again, read as the entry into a main
@@ -83,7 +83,7 @@ class LocalizerConfig:
     ``default`` and ``paper`` (``docs/design-notes.md`` gives what it gains in CT airways and costs in
     procedural ones).
     ``recent_first``: the tracker matches the tracks seen in the last frame before the lost ones
-    (:mod:`localization.tracking`, "Recent tracks first"); off in both presets, an option.
+    (:mod:`localization.tracking`, "Recent tracks first"); off in every preset, an option.
     """
 
     name: str = "default"

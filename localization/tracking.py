@@ -67,7 +67,7 @@ threshold; the core starts a new track, module B hands the label over to it
 unlabelled track's large last box more than the new track's core and revives the lost one, unlabelled,
 while the labelled one is lost. As in DeepSORT's matching cascade (Wojke et al., ICIP 2017), which
 matches the tracks seen most recently first, the tracks seen in the last frame (active and tentative)
-are matched first, and the lost ones only to the detections left. An option, off in both presets
+are matched first, and the lost ones only to the detections left. An option, off in every preset
 (``docs/design-notes.md``).
 
 **Defaults.** The class defaults (``min_hits=1``, ``split_merges=False``) are the paper's tracker, which
