@@ -15,7 +15,12 @@ It plans the tree path from the estimated node to the target and picks what to s
    far end), advanced on at full speed; several are a branching point the localizer has not labelled
    yet, approached slowly: centring the union keeps every orifice in view so that the localizer can
    label them left to right, where steering at one of them would pull the others out of view before
-   they are labelled (the far carina reads as one dark blob that splits as the scope comes closer);
+   they are labelled (the far carina reads as one dark blob that splits as the scope comes closer).
+   Except a lone lumen at a node whose children all leave steeply but one
+   (:func:`~localization.association.way_on`: RMB, the right upper lobe opening on its side wall) when
+   the wanted branch is a steep one: that lumen is the far end past the wanted orifice, which shows
+   only on the side wall on the way there, so the tip advances at search speed with the far end held
+   ``side_offset`` off the centre, away from the side where the tree file puts the wanted branch;
 6. labelled lumens in view, none towards the path: the wanted lumen is out of view. The tree's
    left-to-right order says on which side of the visible ones it lies; bend that way and creep on
    until it appears (a lobar orifice on the side wall, such as the right upper lobe's, comes into view
@@ -61,6 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.features import ACTIVE, PRESENT, X0, Y1, Relation, label_rank, lumen_table, slot_labels, wanted
+from localization.association import way_on
 from localization.tree import AirwayTree
 
 
@@ -174,6 +180,13 @@ class ScriptedPolicy:
             self._integral *= g.straighten
             return self._command(-g.backoff_speed)
         elsewhere = present & (rank == Relation.ELSEWHERE)
+        far = way_on(tree, node)
+        if not elsewhere.any() and active.sum() == 1 and far not in (None, want) and want in tree.children(node):
+            # The far end of a node whose other children open on its side wall, the wanted one among them:
+            # advance on it held off centre, away from where the tree puts the wanted branch.
+            dx, dy = tree.offset(want, far)
+            shift = g.side_offset * np.array([dx, dy]) / max(float(np.hypot(dx, dy)), 1e-9)
+            return self._steer(boxes[active][0] + np.tile(shift, 2), g.search_speed)
         if elsewhere.any():
             # Look beside the visible lumens while creeping on. Backing off instead would read as a
             # retraction to the localizer, which then moves its estimate up the tree.

@@ -93,9 +93,9 @@ recordings' steady insertion, so that the time constants keep the meaning they w
 values let a transient sibling label through). ``expansion_unit=None`` counts frames. A frame without
 motion (red-out, pause) moves nothing: "no event" is evidence only while the scope moves.
 
-The lone lumen that module B names BI from RMB (:func:`~localization.association.way_on`) enters BI
-after the usual evidence, often while the tip is still in RMB; that is deliberate (see
-``docs/design-notes.md``).
+The lone lumen that the default module B names BI from RMB (:func:`~localization.association.way_on`)
+enters BI after the usual evidence, often while the tip is still in RMB; that is deliberate (see
+``docs/design-notes.md``). Module B under the view model names no lone lumen.
 
 **The paper's likelihood** (``likelihood="count"``): the entry only when the active count is back to
 one, its lumen labelled inside a child (strong while the sibling's lost track remains, weak after), the

@@ -38,9 +38,11 @@ layout and the lumens in view; labelled tracks only keep, refine or lose their l
 
 As module C reads it (:mod:`localization.bayes`), a lone lumen in view is the current branch's far end,
 not yet any one orifice: new labels are given only while two or more lumens are active, as in the paper's
-module B, and a lumen labelled then and left alone is what reads as an entry. The tracker-level hand-over
-of a label to a lone new lumen inside its lost box, and the way on at a node whose other children leave
-beyond the field of view, are :mod:`localization.association`'s and run first.
+module B, and a lumen labelled then and left alone is what reads as an entry. That holds at RMB too:
+the default module B's way on (:func:`~localization.association.way_on`, a lone lumen at RMB is BI) is
+not a rule here, since in a long RMB it read BI's entry tens of millimetres early; BI's entry is read when
+its own orifices are labelled. The tracker-level hand-over of a label to a lone new lumen inside its lost
+box is :mod:`localization.association`'s and runs first.
 
 Constants, each set from what it stands for: ``SHIFT_SIGMA`` = 0.5 (the tip points within half a
 half-frame of the axis of its branch), ``SCALE_SIGMA`` = 0.7 (a factor of two either way from the view
@@ -60,7 +62,7 @@ import math
 from collections.abc import Callable, Sequence
 from itertools import product
 
-from localization.association import hand_over, lone_way_on
+from localization.association import hand_over
 from localization.tree import AirwayTree
 from localization.types import Track
 from localization.view_model import Orifice, ViewModel, box_offset
@@ -104,10 +106,9 @@ class ViewAssociation:
             self.view_model = ViewModel(tree, self.view_model.camera)
         if not tracks:
             return {}
-        for rule in (hand_over, lambda ts: lone_way_on(ts, node, tree)):
-            labels = rule(tracks)
-            if labels is not None:
-                return labels
+        labels = hand_over(tracks)
+        if labels is not None:
+            return labels
         members, points = members_and_points(tracks, frame_size)
         allow_new = sum(t.active for t in members) >= 2
         _, labels = best_assignment(

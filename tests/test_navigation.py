@@ -97,6 +97,22 @@ def test_scripted_policy_looks_where_the_tree_puts_an_unseen_side_opening() -> N
     assert aside[1] > 0 and abs(aside[2]) < 1e-6
 
 
+def test_scripted_policy_advances_on_rmbs_far_end_looking_for_the_upper_lobe() -> None:
+    # In RMB with one unlabelled lumen ahead (BI's way on): heading for TriRUL, which opens on the side
+    # wall right of BI, the tip advances with the lumen held left of centre; heading for BI, straight on.
+    def act(target: str) -> np.ndarray:
+        policy = ScriptedPolicy(TREE)
+        for _ in range(5):
+            action = policy.act(_obs("RMB", target, [(0.4, 0.4, 0.6, 0.6)], [None]))
+        return action
+
+    side, ahead, settling = act("TriRUL"), act("BI"), act("RMB")
+    gains = ScriptedPolicy(TREE).gains
+    assert side[1] > 0 and side[0] >= gains.min_advance * gains.search_speed
+    assert abs(ahead[1]) < 1e-6 and ahead[0] > side[0]
+    assert abs(settling[1]) < 1e-6 and settling[0] > 0  # in the target, settling in straight
+
+
 def test_scripted_policy_settles_into_the_target_then_holds() -> None:
     policy = ScriptedPolicy(TREE)
     obs = _obs("LMB", "LMB", [(0.4, 0.4, 0.6, 0.6)], [None])

@@ -126,6 +126,8 @@ def test_labels_persist_and_a_lone_new_lumen_takes_none(model, tree):
     swapped = assoc([_track(1, 0.5, 0.0, "LMB"), _track(2, -0.35, 0.0, "RMB")], "TRA", tree, SIZE)
     assert swapped != {1: "LMB", 2: "RMB"}
     assert assoc([_track(3, 0.0, 0.0)], "TRA", tree, SIZE) == {3: None}
+    # nor at RMB, whose one shallow child the default module B names the lone lumen after
+    assert assoc([_track(4, 0.0, 0.0)], "RMB", tree, SIZE) == {4: None}
     # a lost track keeps its label, and a new lumen beside it takes it only as the same lumen
     labels = assoc([_track(1, -0.5, 0.0, "LMB", active=False), _track(2, 0.35, 0.0, "RMB")], "TRA", tree, SIZE)
     assert labels == {1: "LMB", 2: "RMB"}
