@@ -30,8 +30,10 @@ clutter. Its cost is minus the log of its probability:
   the prior of the previous frame, so one frame's geometry moves a label only against strong evidence.
 
 Labels go to tracks, not to boxes: a lost track holding a label takes part where it was last seen (a new
-lumen does not take its label unless it is that lumen detected again beside it, which costs
-``REFINE_COST``).
+lumen does not take its label unless it is that lumen detected again beside it, its box touching the
+lost one's, which costs ``REFINE_COST``; anywhere else taking it is a switch, ``SWITCH_COST``: from LMB
+a lumen appearing at the right edge took the lost label of LLB6's lumen, last seen in the bottom
+corner, and the lumens beside it were labelled as LMB's orifices while the tip was inside TriLUL).
 
 The assignment of least cost is exhaustive over the few lumens and orifices (at most five orifices in a
 layout and the lumens in view; labelled tracks only keep, refine or lose their labels).
@@ -157,14 +159,19 @@ def members_and_points(
 
 
 def inherited(members: Sequence[Track], combo: Sequence[tuple[str | None, float]]) -> float:
-    """The persistence cost given back where a lost track's label goes to an active track: a lumen
-    detected again beside its lost track (too far for the tracker's IoU) is the same lumen, so the
-    label moving costs ``REFINE_COST``, not a switch."""
-    taken = {c[0] for t, c in zip(members, combo) if t.active and c[0] is not None}
+    """The persistence cost given back where a lost track's label goes to an active track whose box
+    touches the lost one's last box: a lumen detected again beside its lost track (too far for the
+    tracker's IoU) is the same lumen, so the label moving costs ``REFINE_COST``, not a switch. A lumen
+    apart from the lost box is another lumen, and taking the label is a switch."""
+    taken = {c[0]: t for t, c in zip(members, combo) if t.active and c[0] is not None}
     return sum(
         c[1] - REFINE_COST
         for t, c in zip(members, combo)
-        if not t.active and c[0] is None and t.label in taken and c[1] > REFINE_COST
+        if not t.active
+        and c[0] is None
+        and t.label in taken
+        and c[1] > REFINE_COST
+        and taken[t.label].anchor.overlap(t.anchor) > 0.0
     )
 
 

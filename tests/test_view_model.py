@@ -133,6 +133,16 @@ def test_labels_persist_and_a_lone_new_lumen_takes_none(model, tree):
     assert labels == {1: "LMB", 2: "RMB"}
 
 
+@pytest.mark.parametrize(("where", "same"), [((-0.45, 0.05), True), ((-0.5, 0.5), False), ((-0.6, -0.3), False)])
+def test_a_lost_label_goes_only_to_a_lumen_touching_where_it_was_lost(model, tree, where, same):
+    # LMB's track lost at the left, RMB's active: a new lumen whose box touches LMB's last box is LMB
+    # detected again; one apart from it is another lumen and leaves LMB's label where it was.
+    lost, new, rmb = _track(1, -0.5, 0.0, "LMB", active=False), _track(2, *where), _track(3, 0.35, 0.0, "RMB")
+    labels = ViewAssociation(model)([lost, new, rmb], "TRA", tree, SIZE)
+    assert labels[3] == "RMB"
+    assert (labels[2], labels[1]) == (("LMB", None) if same else (None, "LMB"))
+
+
 def test_one_lumen_seen_through_a_child_is_the_childs_and_two_resolve_it(model, tree):
     assoc = ViewAssociation(model)
     # from the trachea, the tip turned towards RMB: its far end lies nearer the centre, where BI's orifice is
