@@ -953,6 +953,7 @@ VIEW_NAVIGATION_CT = (
     ("default", "navigation_ct_variants_validation.json"),
     ("view", "navigation_ct_variants_validation_view.json"),
 )
+VIEW_NAVIGATION_CT_TEST = (("default", "navigation_ct.json"), ("view", "navigation_ct_view.json"))
 
 
 def view_model(res: Results) -> list[str]:
@@ -1033,6 +1034,7 @@ def view_model(res: Results) -> list[str]:
     for group, where in (
         (VIEW_NAVIGATION, "validation anatomies {}"),
         (VIEW_NAVIGATION_CT, "the CT variants {} (validation)"),
+        (VIEW_NAVIGATION_CT_TEST, "the CT patients {} (test split: reported, never used to choose)"),
     ):
         navs = {name: res(file) for name, file in group}
         first = next(iter(navs.values()))
@@ -1055,7 +1057,7 @@ def view_model(res: Results) -> list[str]:
                 for name, d in navs.items()
             ],
         )
-    groups = (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION, VIEW_NAVIGATION_CT)
+    groups = (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION, VIEW_NAVIGATION_CT, VIEW_NAVIGATION_CT_TEST)
     files = ["view_model.json", *(f for group in groups for _, f in group)]
     return lines + sources(res, files)
 
