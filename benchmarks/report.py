@@ -212,9 +212,8 @@ def presets(res: Results) -> list[str]:
         "`default`, BronchoTop as it ships, `paper`, modules A-D as the paper writes them and its authors' "
         "code where the text is silent (its Table III setting), and `view`, `default` with module B as inference "
         "under the view model and module A's weak boxes (see [The view model](#the-view-model)), each with its own "
-        "module A; BT+D on the "
-        "forward-only and forward-backward sequences, and "
-        "module A's detection precision / recall at IoU > 0.3. The presets run on the same recordings, made "
+        "module A; BT+D on the forward-only and forward-backward sequences, and module A's detection precision / "
+        "recall at IoU > 0.3. The presets run on the same recordings, made "
         "at the commit below (the first table's files may come from earlier recordings).",
         "",
     ]
