@@ -31,13 +31,14 @@ localizer with it (``python -m localization.sweep --param appearance=none,strong
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
 from localization.detection import field_of_view
-from localization.types import Direction
+from localization.types import Box, Direction
 
 # Pixels of the small flow image left out inside a field-of-view mask's rim: the rim's blur after
 # downsampling plus the Sobel kernel's reach.
@@ -168,6 +169,29 @@ def _direction(e: float, dead_band: float) -> tuple[Direction, float]:
     return (Direction.FORWARD if e > 0 else Direction.BACKWARD), e
 
 
+@dataclass(frozen=True)
+class ImageMotion:
+    """One frame's image motion from the flow's four-parameter fit ``f(p) = t + e r + w J r`` (``r = p - c``
+    from the frame's centre ``c``, ``J r = (-r_y, r_x)``), in a frame's pixels: translation ``(tx, ty)``,
+    relative scale change ``e``, rotation ``w`` (radians, clockwise)."""
+
+    tx: float
+    ty: float
+    e: float
+    w: float
+    frame_size: tuple[int, int]
+
+    def move(self, box: Box) -> Box:
+        """``box`` carried by the motion: its centre displaced by the flow there, its sides scaled by ``1 + e``."""
+        cx, cy = box.center
+        rx, ry = cx - self.frame_size[0] / 2.0, cy - self.frame_size[1] / 2.0
+        nx = cx + self.tx + self.e * rx - self.w * ry
+        ny = cy + self.ty + self.e * ry + self.w * rx
+        s = max(1.0 + self.e, 0.0) / 2.0
+        hw, hh = (box.x1 - box.x0) * s, (box.y1 - box.y0) * s
+        return Box(nx - hw, ny - hh, nx + hw, ny + hh)
+
+
 class MotionSensor:
     """Camera direction between consecutive frames, the way every localizer here computes it.
 
@@ -203,6 +227,20 @@ class MotionSensor:
             return Direction.STILL, 0.0
         self._system = _similarity_system(self.flow(previous, small), gradient_weights(previous))
         return _direction(_expansion(*self._system), self.dead_band)
+
+    def image_motion(self, frame_size: tuple[int, int]) -> ImageMotion | None:
+        """The last :meth:`direction` frame's similarity motion in the pixels of a frame of ``frame_size``
+        (width, height): :class:`ImageMotion`; None for the first frame or degenerate weights."""
+        if self._system is None:
+            return None
+        solution = _solve(*self._system)
+        if solution is None or not np.all(np.isfinite(solution)):
+            return None
+        w, h = frame_size
+        sx, sy = w / self.small_size, h / self.small_size
+        return ImageMotion(
+            float(solution[0]) * sx, float(solution[1]) * sy, float(solution[2]), float(solution[3]), (w, h)
+        )
 
     @property
     def rotation(self) -> float:

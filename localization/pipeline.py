@@ -4,7 +4,8 @@ Each :meth:`BronchoTop.update` takes one RGB frame and returns an :class:`~local
 
 1. A: detect lumens on the grayscale frame, then track them (IoU tracker);
 2. B: label the tracks with branches of the tree, relative to the previous location S_{t-1};
-3. C: camera direction from optical flow against the previous frame, then the Bayes update;
+3. C: camera direction from optical flow against the previous frame (computed before tracking, which
+   can move its tracks with the image, see below), then the Bayes update;
 4. D: if the update moves the argmax off S_{t-1}, verify the switch (accept / hold / reject).
 
 Flow and the siamese network share one small grayscale copy of the frame (64x64 by default): motion
@@ -25,6 +26,9 @@ chosen from closed-loop failures, not on the training sequences). With ``weak_bo
 preset, off in ``default`` and ``paper``) the K-means detector's components that fail only its fill test
 may continue a lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other
 detectors give none.
+With ``motion_compensation`` (on in the ``view`` preset, off in ``default`` and ``paper``) the flow runs
+before the tracker, and the tracker moves every track's box with the image's motion since the last frame
+before matching (:mod:`localization.tracking`, "Motion compensation").
 With ``recent_first`` (an option, off in every preset) the tracker matches the tracks seen in the last
 frame before the lost ones (:mod:`localization.tracking`, "Recent tracks first").
 Module D's forward reference frame is the last one showing the branching point, i.e. two or more active
@@ -88,6 +92,7 @@ class BronchoTop:
         verifier_params: Mapping[str, Any] | None = None,
         weak_boxes: bool = _SHIPPED.weak_boxes,
         recent_first: bool = _SHIPPED.recent_first,
+        motion_compensation: bool = _SHIPPED.motion_compensation,
     ) -> None:
         if verifier is not None and not use_switch_verification:
             raise ValueError("a verifier was passed with use_switch_verification=False")
@@ -114,6 +119,7 @@ class BronchoTop:
             recent_first=recent_first,
         )
         self.weak_boxes = weak_boxes
+        self.motion_compensation = motion_compensation
         self.motion = MotionSensor(flow, small_size, dead_band)
         self.filter = TopologicalFilter(self.tree, **dict(filter_params or {}))
         if use_switch_verification and verifier is None:
@@ -143,6 +149,7 @@ class BronchoTop:
             "verifier_params": dict(config.verifier_params),
             "weak_boxes": config.weak_boxes,
             "recent_first": config.recent_first,
+            "motion_compensation": config.motion_compensation,
         }
         overrides = {k: v for k, v in overrides.items() if not (k == "detector" and v is None)}
         if overrides.get("verifier") is not None or not overrides.get("use_switch_verification", True):
@@ -204,9 +211,10 @@ class BronchoTop:
         else:
             boxes, anchors = self.detector.detect_anchored(image)
         t2 = perf_counter()
-        tracks = self.tracker.update(boxes, anchors, weak)
-        t3 = perf_counter()
         direction, expansion = self.motion.direction(small)
+        t3 = perf_counter()
+        motion = self.motion.image_motion((gray.shape[1], gray.shape[0])) if self.motion_compensation else None
+        tracks = self.tracker.update(boxes, anchors, weak, motion=None if motion is None else motion.move)
         t4 = perf_counter()
         if hasattr(self._associate, "turn"):  # module B carries the roll by the flow's rotation
             self._associate.turn(self.motion.rotation)
@@ -243,8 +251,8 @@ class BronchoTop:
         self.timings = {
             "preprocess": t1 - t0,
             "detect": t2 - t1,
-            "track": t3 - t2,
-            "flow": t4 - t3,
+            "flow": t3 - t2,
+            "track": t4 - t3,
             "associate": t5 - t4,
             "filter_verify": t6 - t5,
             "total": t6 - t0,

@@ -84,6 +84,9 @@ class LocalizerConfig:
     procedural ones).
     ``recent_first``: the tracker matches the tracks seen in the last frame before the lost ones
     (:mod:`localization.tracking`, "Recent tracks first"); off in every preset, an option.
+    ``motion_compensation``: the tracker moves its tracks' boxes with the image's motion between frames (the
+    optical flow's similarity fit) before matching (:mod:`localization.tracking`, "Motion compensation"); on
+    in ``view``, off in ``default`` and ``paper``.
     """
 
     name: str = "default"
@@ -99,6 +102,7 @@ class LocalizerConfig:
     branching_reference: bool = True
     weak_boxes: bool = False
     recent_first: bool = False
+    motion_compensation: bool = False
 
     def __post_init__(self) -> None:
         if self.association not in ASSOCIATIONS:
@@ -142,16 +146,17 @@ PRESETS: dict[str, LocalizerConfig] = {
         branching_reference=False,
     ),
     "default": LocalizerConfig(),
-    "view": LocalizerConfig(name="view", association="view", weak_boxes=True),
+    "view": LocalizerConfig(name="view", association="view", weak_boxes=True, motion_compensation=True),
 }
 """The presets by name (module docstring). ``view`` is ``default`` with module B as inference under the view
-model (:mod:`localization.view_association`) and module A's weak boxes (``weak_boxes``), the localizer being
-built towards; ``default`` ships."""
+model (:mod:`localization.view_association`), module A's weak boxes (``weak_boxes``) and motion-compensated
+tracking (``motion_compensation``), the localizer being built towards; ``default`` ships."""
 
 PRESET_NAMES = tuple(PRESETS)
 PRESET_HELP = (
     "localizer preset: default (BronchoTop as it ships), paper (modules A-D as the paper writes them) or view "
-    "(default with module B under the view model and weak boxes); localization/presets.py; default default"
+    "(default with module B under the view model, weak boxes and motion-compensated tracking); "
+    "localization/presets.py; default default"
 )
 
 

@@ -70,6 +70,18 @@ matches the tracks seen most recently first, the tracks seen in the last frame (
 are matched first, and the lost ones only to the detections left. An option, off in every preset
 (``docs/design-notes.md``).
 
+**Motion compensation** (``motion``; not in the paper). Between two frames the whole image moves with
+the tip: a bend translates it, insertion scales it about the centre, roll turns it. A lumen's box moves
+with it, and in a bend of a few pixels a frame (the scope turning into a branch, or searching at a
+branching point) it moves past IoU 0.3 of its last box within a frame or two: its track is lost and the
+lumen comes back as a new, unlabelled track, which module C reads as the labelled lumen gone. As the
+camera motion compensation of BoT-SORT (Aharon et al., 2022) warps each track's predicted box by the
+image motion between frames before matching, :meth:`IoUTracker.update` given that motion (a function
+from a box to where it is now: :meth:`~localization.flow.ImageMotion.move`, the optical flow's
+similarity fit) first moves every track's box and anchor with it, so a lost track's box goes on following
+the image while it is kept and module B reads its lumen where it is. On in the ``view`` preset
+(:class:`~localization.pipeline.BronchoTop`'s ``motion_compensation``), off in ``default`` and ``paper``.
+
 **Defaults.** The class defaults (``min_hits=1``, ``split_merges=False``) are the paper's tracker, which
 the tracking baselines (:mod:`localization.baselines`) use; BronchoTop
 (:class:`~localization.pipeline.BronchoTop`) passes :data:`BRONCHOTOP` (``min_hits=3``,
@@ -81,7 +93,7 @@ in the one-lumen case instead (:mod:`localization.association`).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -149,7 +161,11 @@ class IoUTracker:
         return list(self._tracks)
 
     def update(
-        self, boxes: Sequence[Box], anchors: Sequence[Box] | None = None, weak: Sequence[Box] = ()
+        self,
+        boxes: Sequence[Box],
+        anchors: Sequence[Box] | None = None,
+        weak: Sequence[Box] = (),
+        motion: Callable[[Box], Box] | None = None,
     ) -> list[Track]:
         """Match this frame's detections to the tracks and return the updated tracks, in order of id.
 
@@ -167,6 +183,8 @@ class IoUTracker:
         as anchor a box that does not (:class:`~localization.level_sets.RefitDetector`: the K-means box
         it refitted).
         """
+        if motion is not None:
+            self._carry(motion)
         boxes = [Box(*b) for b in boxes]
         anchors = boxes if anchors is None else [Box(*b) for b in anchors]
         if len(anchors) != len(boxes):
@@ -215,6 +233,11 @@ class IoUTracker:
                 self._tentative.append((box, anchor, hits))
         self._tracks = updated
         return self.tracks
+
+    def _carry(self, motion: Callable[[Box], Box]) -> None:
+        """Move every track's box and anchor with the image's motion since the last frame."""
+        self._tracks = [dataclasses.replace(t, anchor=motion(t.anchor), box=motion(t.box)) for t in self._tracks]
+        self._tentative = [(b, motion(a), h) for b, a, h in self._tentative]
 
     def _continue_weakly(
         self, matched: Mapping[int, int], weak: Sequence[Box], untaken: Sequence[Box]

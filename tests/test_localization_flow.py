@@ -8,7 +8,7 @@ import pytest
 
 from localization.flow import DISFlow, FlowEstimator, expansion, motion_direction
 from localization.synthetic import synthetic_frame, warp
-from localization.types import Direction
+from localization.types import Box, Direction
 
 
 def small(frame: np.ndarray, size: int = 64) -> np.ndarray:
@@ -90,3 +90,30 @@ def test_a_zoom_behind_a_scope_mask_is_still_forward(kind):
     direction, score = motion_direction(DISFlow()(a, b), image=a)
     # Weighted in, the rim held this 1.5 % zoom at an expansion of 0.002 (``still``).
     assert direction is Direction.FORWARD and score > 0.005, score
+
+
+def test_image_motion_of_a_bend_and_a_zoom_moves_a_box_with_the_image():
+    """The sensor's :meth:`~localization.flow.MotionSensor.image_motion`, in the full frame's pixels: a
+    translation of (12, -8) px is read within 3 px, a zoom of 3 % as an expansion of 3 % and no
+    translation; :meth:`~localization.flow.ImageMotion.move` carries a box with it."""
+    from localization.flow import MotionSensor
+
+    shifted = cv2.warpAffine(FRAME, np.float32([[1, 0, 12], [0, 1, -8]]), (256, 256), borderMode=cv2.BORDER_REFLECT)
+    sensor = MotionSensor()
+    assert sensor.image_motion((256, 256)) is None  # no flow before the second frame
+    sensor.direction(small(FRAME))
+    sensor.direction(small(shifted))
+    bend = sensor.image_motion((256, 256))
+    assert bend is not None
+    assert bend.tx == pytest.approx(12.0, abs=3.0) and bend.ty == pytest.approx(-8.0, abs=3.0)
+    moved = bend.move(Box(100, 100, 140, 120))
+    assert moved.center == pytest.approx((132.0, 102.0), abs=3.0)
+    assert moved.x1 - moved.x0 == pytest.approx(40.0, abs=1.0)
+    sensor.reset()
+    sensor.direction(small(FRAME))
+    sensor.direction(small(warp(FRAME, 1.03, 0.0)))
+    zoom = sensor.image_motion((256, 256))
+    assert zoom is not None
+    assert zoom.e == pytest.approx(0.03, abs=0.012) and abs(zoom.tx) < 2.0 and abs(zoom.ty) < 2.0
+    grown = zoom.move(Box(160, 128, 200, 168))  # right of the centre: it moves outwards as it grows
+    assert grown.center[0] > 180.0 + 1.0 and grown.x1 - grown.x0 > 40.0

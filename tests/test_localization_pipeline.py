@@ -236,3 +236,19 @@ def test_weak_boxes_keep_a_lumen_whose_outline_stops_being_a_blob():
     assert states[False][3] == states[True][3] == 2  # both lumens tracked before
     assert states[True][4:7] == [2, 2, 2] and states[False][4:7] == [1, 1, 1]
     assert not BronchoTop().weak_boxes and not BronchoTop.paper(use_switch_verification=False).weak_boxes
+
+
+def test_motion_compensation_keeps_a_lumen_on_its_track_through_a_fast_bend():
+    """A bend that moves the image 12 px a frame (a lumen 20 px wide moves to IoU 0.25 of its last box,
+    below the tracker's 0.3): with ``motion_compensation`` (the ``view`` preset's) the tracker moves its
+    boxes by the flow's image motion and the lumen keeps one track all the way; without it, every frame
+    starts a new one. The frames are windows sliding over one wider scene."""
+    scene, _ = synthetic_frame(width=512, height=256, lumens=((0.45, 0.5, 0.02, 0.05),), seed=3)
+    frames = [np.ascontiguousarray(scene[:, 12 * k : 12 * k + 256]) for k in range(14)]
+    ids = {}
+    for compensated in (False, True):
+        loc = BronchoTop(use_switch_verification=False, min_hits=1, motion_compensation=compensated)
+        seen = [t.id for f in frames for t in loc.update(f).tracks if t.active]
+        assert len(seen) >= 12  # the lumen is detected in (nearly) every frame either way
+        ids[compensated] = set(seen)
+    assert len(ids[True]) == 1 and len(ids[False]) >= 10

@@ -297,3 +297,24 @@ def test_recent_first_keeps_a_lumen_on_the_track_that_continued_it(recent_first)
     tracker.update([Box(10, 10, 60, 60)])
     tracker.update([])
     assert [(t.id, t.active) for t in tracker.update([Box(12, 12, 62, 62)])] == [(0, True)]
+
+
+def test_motion_carries_the_tracks_so_a_lumen_that_jumps_with_the_image_keeps_its_track():
+    """A bend moves the whole image 25 px between frames: the lumen's box moves past IoU 0.3 of its last
+    one. Carried by the image's motion (:class:`~localization.flow.ImageMotion`), its track goes on; without
+    the motion it is a new track. A lost track's box moves with the image too, so module B reads where
+    its lumen is now."""
+    from localization.flow import ImageMotion
+
+    bend = ImageMotion(tx=25.0, ty=0.0, e=0.0, w=0.0, frame_size=(256, 256))
+    start, jumped = Box(100, 100, 130, 130), Box(125, 100, 155, 130)
+    for carried in (False, True):
+        tracker = IoUTracker(min_hits=1)
+        (first,) = tracker.update([start])
+        tracks = tracker.update([jumped], motion=bend.move if carried else None)
+        active = [t for t in tracks if t.active]
+        assert (active[0].id == first.id) is carried
+    tracker = IoUTracker(min_hits=1)
+    tracker.update([start])
+    (lost,) = tracker.update([], motion=bend.move)
+    assert not lost.active and lost.box == jumped and lost.anchor == jumped
