@@ -107,7 +107,8 @@ node. For every node one transition from S_{t-1} (itself, its parent, its childr
 probability of the tracked lumens under ``k``'s view (:mod:`localization.view_model`), the best assignment
 of the lumens to ``k``'s orifices, far end or clutter with the labels they carried into the frame as
 identities; the direction-gated transition and the weighting by expansion are the same. None of the
-constants above but the transition's and the expansion's take part.
+constants above but the transition's and the expansion's take part. The ``view`` preset runs it
+(:mod:`localization.presets`).
 
 Invariants: the belief sums to one, is finite, and moves at most one edge of the tree per frame (the
 likelihood is positive everywhere and only reweights the predicted mass, so no floor that would put

@@ -146,16 +146,24 @@ PRESETS: dict[str, LocalizerConfig] = {
         branching_reference=False,
     ),
     "default": LocalizerConfig(),
-    "view": LocalizerConfig(name="view", association="view", weak_boxes=True, motion_compensation=True),
+    "view": LocalizerConfig(
+        name="view",
+        association="view",
+        filter_params=(("likelihood", "view"),),
+        weak_boxes=True,
+        motion_compensation=True,
+    ),
 }
-"""The presets by name (module docstring). ``view`` is ``default`` with module B as inference under the view
-model (:mod:`localization.view_association`), module A's weak boxes (``weak_boxes``) and motion-compensated
-tracking (``motion_compensation``), the localizer being built towards; ``default`` ships."""
+"""The presets by name (module docstring). ``view`` is ``default`` with modules B and C under the view model
+(module B's inference, :mod:`localization.view_association`, and module C's likelihood of the tracked lumens
+under each reachable node's view, :mod:`localization.view_likelihood`), module A's weak boxes (``weak_boxes``)
+and motion-compensated tracking (``motion_compensation``), the localizer being built towards; ``default``
+ships."""
 
 PRESET_NAMES = tuple(PRESETS)
 PRESET_HELP = (
     "localizer preset: default (BronchoTop as it ships), paper (modules A-D as the paper writes them) or view "
-    "(default with module B under the view model, weak boxes and motion-compensated tracking); "
+    "(default with modules B and C under the view model, weak boxes and motion-compensated tracking); "
     "localization/presets.py; default default"
 )
 

@@ -25,11 +25,12 @@ likelihood is tempered, ``P(Z_t | k) = exp(-cost_k / EVIDENCE_FRAMES)``, one ind
 ``EVIDENCE_FRAMES`` frames of steady insertion (the filter weights each frame by its expansion as before).
 Nodes out of one transition's reach get the least likely of the reachable ones' values.
 
-It is an option of :class:`~localization.bayes.TopologicalFilter` (``likelihood="view"``), in no preset: on
-the localizer's validation sequences (``assets/datasets/localizer_validation.yaml`` and the CT variants) it
-reads entries in views the events likelihood misses, but it also moves ahead of the scope where one view
-lasts, since a view that does not change is counted again every frame however it is tempered; the events
-likelihood counts a change once.
+It is :class:`~localization.bayes.TopologicalFilter`'s ``likelihood="view"``, which the ``view`` preset runs
+(:mod:`localization.presets`). A view that does not change is counted again every frame however it is
+tempered, where the events likelihood counts a change once, so it can move ahead of the scope where one
+view lasts; on validation, under the ``view`` preset's other modules, the closed loop reaches more targets
+with it than with the events likelihood (``docs/design-notes.md``, "Module C: the view likelihood in the
+view preset") and the localizer's validation sequences score within 0.2 points.
 """
 
 from __future__ import annotations

@@ -45,12 +45,19 @@ def test_the_options_reach_the_modules_they_set(tree):
     assert not shipped.detector.bodies and not shipped.tracker.recent_first and not shipped.weak_boxes
 
 
-def test_the_view_preset_is_the_default_with_the_view_association_weak_boxes_and_motion_compensation(tree):
+def test_the_view_preset_is_the_default_with_modules_b_and_c_under_the_view_model_weak_boxes_and_motion(tree):
     view = BronchoTop.named("view", tree, use_switch_verification=False)
     assert view.association == "view" and view.weak_boxes and view.motion_compensation
-    assert not BronchoTop.default(tree, use_switch_verification=False).motion_compensation
+    assert view.filter.likelihood_rule == "view"
+    shipped = BronchoTop.default(tree, use_switch_verification=False)
+    assert not shipped.motion_compensation and shipped.filter.likelihood_rule == "events"
     as_default = dataclasses.replace(
-        PRESETS["view"], name="default", association="orifices", weak_boxes=False, motion_compensation=False
+        PRESETS["view"],
+        name="default",
+        association="orifices",
+        filter_params=(),
+        weak_boxes=False,
+        motion_compensation=False,
     )
     assert as_default == PRESETS["default"]  # nothing else differs
 
