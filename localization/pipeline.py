@@ -26,8 +26,8 @@ chosen from closed-loop failures, not on the training sequences). With ``weak_bo
 preset, off in ``default`` and ``paper``) the K-means detector's components that fail only its fill test
 may continue a lumen tracked in the last frame (:mod:`localization.tracking`, "Weak boxes"); the other
 detectors give none.
-With ``motion_compensation`` (on in the ``view`` preset, off in ``default`` and ``paper``) the flow runs
-before the tracker, and the tracker moves every track's box with the image's motion since the last frame
+With ``motion_compensation`` (on in the ``view`` preset, off in ``default`` and ``paper``) the tracker moves
+every track's box with the image's motion since the last frame, from the flow computed just before it,
 before matching (:mod:`localization.tracking`, "Motion compensation").
 With ``recent_first`` (an option, off in every preset) the tracker matches the tracks seen in the last
 frame before the lost ones (:mod:`localization.tracking`, "Recent tracks first").
