@@ -1,7 +1,7 @@
 """Per-frame latency of BronchoTop's stages and of every localizer, on one CPU core, at 256x256.
 
     python -m benchmarks.localization [--data DIR ...] [--json PATH] [--frames N] [--repeat R]
-                                      [--detector kmeans|levelset|refit] [--localizer default|paper]
+                                      [--detector kmeans|levelset|refit] [--localizer paper|default|view]
 
 The process is pinned to one core (``os.sched_setaffinity``) with one torch and one OpenCV thread, so
 the numbers are those of a single core whatever the machine. Frames are the first ``--frames`` frames of
@@ -22,7 +22,7 @@ Writes JSON (default ``benchmarks/results/localization.json``)::
 
     {"format": "bronchotop-benchmark-v1", "cpu": core, "torch_threads": 1, "opencv_threads": 1,
      "frame_size": [256, 256], "frames": n, "repeat": r, "source": "synthetic" or [dirs],
-     "target_ms": 3.0, "detector": "kmeans" | "levelset" | "refit", "localizer": "default" | "paper",
+     "target_ms": 3.0, "detector": "kmeans" | "levelset" | "refit", "localizer": "paper" | "default" | "view",
      "methods": {name: {"median_ms": ms, "p90_ms": ms, "weights": "trained" | "untrained" | null,
                         "stages_ms": {stage: median ms} (BT and BT+D only),
                         "meets_target": bool (BT and BT+D only)}}}

@@ -47,6 +47,8 @@ EVALUATION = {
     "truth": "evaluation_sim_test_truth.json",
 }
 LATENCY = {"kmeans": "localization.json", "levelset": "localization_levelset.json", "refit": "localization_refit.json"}
+# The same benchmark per localizer preset (K-means detector); `default` is localization.json above.
+LATENCY_PRESETS = {"default": "localization.json", "paper": "localization_paper.json", "view": "localization_view.json"}
 # Closed-loop navigation, default detector: (what the anatomy set is for, scripted file, behaviour-clone file).
 # The clone's files are named navigation_ppo*: they were run as --policy ppo when ppo named the clone.
 NAVIGATION = [
@@ -303,7 +305,21 @@ def latency(res: Results) -> list[str]:
         "",
     ]
     lines += table(["method", *(f"`{d}`" for d in LATENCY)], rows)
-    return lines + sources(res, list(LATENCY.values()))
+    presets = {p: res(name) for p, name in LATENCY_PRESETS.items()}
+    for p, d in presets.items():
+        if d["localizer"] != p or d["detector"] != "kmeans":
+            have = f"the {d['localizer']} preset with {d['detector']}"
+            raise InputError(f"benchmarks/results/{LATENCY_PRESETS[p]}: {have}, not {p} with kmeans")
+    rows = [[m, *(ms(presets[p]["methods"][m]["median_ms"]) for p in presets)] for m in ("BT", "BT+D")]
+    rows += [[f"BT+D: {s}", *(ms(presets[p]["methods"]["BT+D"]["stages_ms"][s]) for p in presets)] for s in stages]
+    lines += [
+        "",
+        "Per localizer preset (`--localizer`), K-means detector, the same frames and core: BT and BT+D and the "
+        "stages of the BT+D update.",
+        "",
+    ]
+    lines += table(["method", *(f"`{p}`" for p in presets)], rows)
+    return lines + sources(res, list(dict.fromkeys([*LATENCY.values(), *LATENCY_PRESETS.values()])))
 
 
 def closed_loop_recordings(res: Results) -> list[str]:

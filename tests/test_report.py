@@ -10,6 +10,7 @@ What the report refuses (exit 2, one line ``error: ...`` on stderr, nothing writ
 - a results file that no table reads (remove it: git keeps it);
 - a results file that a table reads and that is missing;
 - a results file that is not JSON;
+- a latency file of another preset than the column it fills;
 - ``--results`` that is not a folder;
 - ``--out`` that is a folder (what is in it is left alone);
 - a README without the results markers.
@@ -93,11 +94,22 @@ def _stripped(results: Path) -> None:
     (results / "simulation.json").write_text(json.dumps(data))
 
 
+def _relabelled(results: Path) -> None:
+    data = json.loads((results / "localization_view.json").read_text())
+    data["localizer"] = "default"
+    (results / "localization_view.json").write_text(json.dumps(data))
+
+
 REFUSALS = {
     "no provenance": (_stripped, [], 'results/simulation.json: no "provenance" with the command and commit'),
     "a file no table reads": (lambda r: (r / "extra.json").write_text("{}"), [], "extra.json: no table reads it"),
     "a file a table reads is missing": (lambda r: (r / "sweep.json").unlink(), [], "sweep.json: missing"),
     "not JSON": (lambda r: (r / "appearance.json").write_text("{"), [], "appearance.json: not readable JSON"),
+    "a latency file of another preset": (
+        _relabelled,
+        [],
+        "localization_view.json: the default preset with kmeans, not view with kmeans",
+    ),
     "--results not a folder": (lambda r: None, ["--results", "README.md"], "--results README.md: not a folder"),
     "--out a folder": (lambda r: None, ["--out", "{tmp}/outdir"], "is a folder; name a file"),
     "README without markers": (lambda r: None, ["--readme", "{tmp}/plain.md"], "plain.md: no results markers"),
