@@ -26,3 +26,7 @@ test:
   - 201-224      # the held-out test set (heldout_test.yaml, 48 sequences), used nowhere else
   - patient1     # the CT patients (ct.yaml test01-04)
   - patient2
+  - "patient1:3" # CT variations held out: the closed loop of both presets is reported on them (docs/results.md,
+  - "patient1:4" # "The view model"), where patient1:1-2 and patient2:1-2, in no split, are what the view
+  - "patient2:3" # preset's choices were validated on
+  - "patient2:4"
