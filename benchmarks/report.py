@@ -970,6 +970,10 @@ VIEW_NAVIGATION_CT = (
     ("view", "navigation_ct_variants_validation_view.json"),
 )
 VIEW_NAVIGATION_CT_TEST = (("default", "navigation_ct.json"), ("view", "navigation_ct_view.json"))
+VIEW_NAVIGATION_CT_HELDOUT = (
+    ("default", "navigation_ct_variants_heldout.json"),
+    ("view", "navigation_ct_variants_heldout_view.json"),
+)
 
 
 def view_model(res: Results) -> list[str]:
@@ -1053,6 +1057,7 @@ def view_model(res: Results) -> list[str]:
         (VIEW_NAVIGATION, "validation anatomies {}"),
         (VIEW_NAVIGATION_CT, "the CT variants {} (validation)"),
         (VIEW_NAVIGATION_CT_TEST, "the CT patients {} (test split: reported, never used to choose)"),
+        (VIEW_NAVIGATION_CT_HELDOUT, "the CT variants {} (test split: reported, never used to choose)"),
     ):
         navs = {name: res(file) for name, file in group}
         first = next(iter(navs.values()))
@@ -1075,7 +1080,14 @@ def view_model(res: Results) -> list[str]:
                 for name, d in navs.items()
             ],
         )
-    groups = (VIEW_VALIDATION, VIEW_ROLL, VIEW_NAVIGATION, VIEW_NAVIGATION_CT, VIEW_NAVIGATION_CT_TEST)
+    groups = (
+        VIEW_VALIDATION,
+        VIEW_ROLL,
+        VIEW_NAVIGATION,
+        VIEW_NAVIGATION_CT,
+        VIEW_NAVIGATION_CT_TEST,
+        VIEW_NAVIGATION_CT_HELDOUT,
+    )
     files = ["view_model.json", *(f for group in groups for _, f in group)]
     return lines + sources(res, files)
 
