@@ -963,6 +963,7 @@ def heldout_benchmark(res: Results) -> list[str]:
 
 
 VIEW_VALIDATION = (("default", "evaluation_validation_default.json"), ("view", "evaluation_validation_view.json"))
+VIEW_CT_SEQUENCES = (("default", "evaluation_ct.json"), ("view", "evaluation_ct_view.json"))
 VIEW_ROLL = (("default", "sweep_roll_default.json"), ("view", "sweep_roll_view.json"))
 VIEW_NAVIGATION = (("default", "navigation_scripted_anatomies_51-60.json"), ("view", "navigation_validation_view.json"))
 VIEW_NAVIGATION_CT = (
@@ -1030,6 +1031,17 @@ def view_model(res: Results) -> list[str]:
     lines += table(["preset", "sequences", "BT", "BT+D"], rows)
     lines += [
         "",
+        "On the CT test sequences (`ct.yaml`'s test split, plain and strong: reported, never used to choose):",
+        "",
+    ]
+    rows = []
+    for name, file in VIEW_CT_SEQUENCES:
+        data = res(file)
+        acc = data["average_accuracy"]
+        rows.append([f"`{name}`", str(len(data["sequences"])), pct(acc.get("BT")), pct(acc.get("BT+D"))])
+    lines += table(["preset", "sequences", "BT", "BT+D"], rows)
+    lines += [
+        "",
     ]
     sweeps_ = {name: res(file) for name, file in VIEW_ROLL}
     rolls = [str(r) for r in next(iter(sweeps_.values()))["grid"]["roll"]]
@@ -1082,6 +1094,7 @@ def view_model(res: Results) -> list[str]:
         )
     groups = (
         VIEW_VALIDATION,
+        VIEW_CT_SEQUENCES,
         VIEW_ROLL,
         VIEW_NAVIGATION,
         VIEW_NAVIGATION_CT,
