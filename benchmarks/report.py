@@ -977,6 +977,16 @@ VIEW_NAVIGATION_CT_HELDOUT = (
 )
 
 
+def preset_accuracy(res: Results, group: Sequence[tuple[str, str]]) -> list[str]:
+    """The table of BT and BT+D average accuracy of each (preset, localization.evaluate file) of ``group``."""
+    rows = []
+    for name, file in group:
+        data = res(file)
+        acc = data["average_accuracy"]
+        rows.append([f"`{name}`", str(len(data["sequences"])), pct(acc.get("BT")), pct(acc.get("BT+D"))])
+    return table(["preset", "sequences", "BT", "BT+D"], rows)
+
+
 def view_model(res: Results) -> list[str]:
     check = res("view_model.json")
     models = check["models"]
@@ -1023,23 +1033,13 @@ def view_model(res: Results) -> list[str]:
         "constants were chosen:",
         "",
     ]
-    evals = {name: res(file) for name, file in VIEW_VALIDATION}
-    rows = []
-    for name, data in evals.items():
-        acc = data["average_accuracy"]
-        rows.append([f"`{name}`", str(len(data["sequences"])), pct(acc.get("BT")), pct(acc.get("BT+D"))])
-    lines += table(["preset", "sequences", "BT", "BT+D"], rows)
+    lines += preset_accuracy(res, VIEW_VALIDATION)
     lines += [
         "",
         "On the CT test sequences (`ct.yaml`'s test split, plain and strong: reported, never used to choose):",
         "",
     ]
-    rows = []
-    for name, file in VIEW_CT_SEQUENCES:
-        data = res(file)
-        acc = data["average_accuracy"]
-        rows.append([f"`{name}`", str(len(data["sequences"])), pct(acc.get("BT")), pct(acc.get("BT+D"))])
-    lines += table(["preset", "sequences", "BT", "BT+D"], rows)
+    lines += preset_accuracy(res, VIEW_CT_SEQUENCES)
     lines += [
         "",
     ]
