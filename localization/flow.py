@@ -125,8 +125,8 @@ def _expansion(normal: np.ndarray, rhs: np.ndarray) -> float:
     return 0.0 if solution is None else float(solution[2])
 
 
-def _rotation(normal: np.ndarray, rhs: np.ndarray) -> float:
-    solution = _solve(normal, rhs)
+def _rotation(solution: np.ndarray | None) -> float:
+    """The rotation ``w`` of a four-parameter solution ``(t_x, t_y, e, w)``; 0 where there is none."""
     return 0.0 if solution is None or not np.isfinite(solution[3]) else float(solution[3])
 
 
@@ -144,7 +144,7 @@ def similarity_motion(flow: np.ndarray, weights: np.ndarray | None = None) -> tu
     which module C's time constants were set with. ``w`` is 0 when the weights are degenerate.
     """
     normal, rhs = _similarity_system(flow, weights)
-    return _expansion(normal, rhs), _rotation(normal, rhs)
+    return _expansion(normal, rhs), _rotation(_solve(normal, rhs))
 
 
 def motion_direction(
@@ -209,10 +209,13 @@ class MotionSensor:
         self.dead_band = dead_band
         self._previous: np.ndarray | None = None
         self._system: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's flow fit
+        self._solution: np.ndarray | None = None  # its four-parameter solution, once asked for
+        self._solved = False
 
     def reset(self) -> None:
         self._previous = None
         self._system = None
+        self._solved = False
 
     def shrink(self, gray: np.ndarray) -> np.ndarray:
         """The ``small_size`` square copy the flow runs on."""
@@ -223,6 +226,7 @@ class MotionSensor:
         expansion it was decided on (0 for the first frame)."""
         previous, self._previous = self._previous, small
         self._system = None
+        self._solved = False
         if previous is None:
             return Direction.STILL, 0.0
         self._system = _similarity_system(self.flow(previous, small), gradient_weights(previous))
@@ -231,9 +235,7 @@ class MotionSensor:
     def image_motion(self, frame_size: tuple[int, int]) -> ImageMotion | None:
         """The last :meth:`direction` frame's similarity motion in the pixels of a frame of ``frame_size``
         (width, height): :class:`ImageMotion`; None for the first frame or degenerate weights."""
-        if self._system is None:
-            return None
-        solution = _solve(*self._system)
+        solution = self._similarity()
         if solution is None or not np.all(np.isfinite(solution)):
             return None
         w, h = frame_size
@@ -246,7 +248,15 @@ class MotionSensor:
     def rotation(self) -> float:
         """The image's rotation over the last :meth:`direction` frame (radians, clockwise;
         :func:`similarity_motion`), 0 for the first frame; solved only when asked for."""
-        return 0.0 if self._system is None else _rotation(*self._system)
+        return _rotation(self._similarity())
+
+    def _similarity(self) -> np.ndarray | None:
+        """The last frame's four-parameter fit ``(t_x, t_y, e, w)``, solved once for :meth:`image_motion` and
+        :attr:`rotation` alike; None for the first frame or degenerate weights."""
+        if not self._solved:
+            self._solution = None if self._system is None else _solve(*self._system)
+            self._solved = True
+        return self._solution
 
     def __call__(self, gray: np.ndarray) -> Direction:
         return self.direction(self.shrink(gray))[0]
